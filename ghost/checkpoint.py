@@ -1,0 +1,239 @@
+"""GHOST weights directories: ``manifest.json`` plus one safetensors file per stage. Nothing is unpickled.
+
+Layout::
+
+    DIR/manifest.json               format version, size, backbone, each stage's config, provenance,
+                                    and the SHA-256 of every weights file
+    DIR/backbone.safetensors        the lite backbone (absent for DINOv3, which lives in its own HF folder)
+    DIR/transdino.safetensors  DIR/transdecomp.safetensors  DIR/dafnet.safetensors  DIR/geosemtransnet.safetensors
+
+The backbone entry is ``{"kind": "lite", "dim": ..., "widths": [...]}`` or ``{"kind": "dinov3", "path":
+"dinov3"}`` (a transformers directory; relative paths are resolved against DIR). Provenance records
+whether the weights were trained, on what, for how many steps, with which seed: every output made from
+untrained weights says so.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from ghost.backbones import LiteBackbone, load_dinov3
+from ghost.models.registry import NETWORKS, build_network, preset_config
+
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+BACKBONE_FILE = "backbone.safetensors"
+LITE_BACKBONE_DIM = 64
+# The embedded default, trained on synth-v1 (see its model card).
+DEFAULT_WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "assets" / "weights" / "ghost-lite"
+
+
+class CheckpointError(ValueError):
+    """A weights directory that cannot be used; the message names the file (and tensor) at fault."""
+
+
+def default_weights_dir() -> Path:
+    return DEFAULT_WEIGHTS_DIR
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def save_module(module: nn.Module, path: Path, *, dtype: torch.dtype | None = None) -> str:
+    """Write a module's state dict to safetensors (optionally cast, e.g. fp16 to ship); returns its SHA-256."""
+    tensors = {}
+    for key, value in module.state_dict().items():
+        value = value.detach().cpu().contiguous()
+        if dtype is not None and value.is_floating_point():
+            value = value.to(dtype)
+        tensors[key] = value.clone()  # safetensors refuses tensors that share storage
+    save_file(tensors, str(path), metadata={"format_version": str(FORMAT_VERSION)})
+    return _sha256(path)
+
+
+def load_module(module: nn.Module, path: Path, expected_sha256: str | None = None) -> nn.Module:
+    """Load safetensors weights into ``module``, checking the hash, every key and every shape."""
+    if not path.is_file():
+        raise CheckpointError(f"missing weights file {path}")
+    if expected_sha256 is not None and _sha256(path) != expected_sha256:
+        raise CheckpointError(
+            f"{path} does not match the SHA-256 recorded in {path.parent / MANIFEST}: the file was "
+            "modified or corrupted after it was saved"
+        )
+    try:
+        tensors = load_file(str(path))
+    except (SafetensorError, OSError) as error:
+        raise CheckpointError(f"{path} is not a readable safetensors file: {error}") from error
+    own = module.state_dict()
+    missing = sorted(set(own) - set(tensors))
+    unexpected = sorted(set(tensors) - set(own))
+    if missing or unexpected:
+        raise CheckpointError(
+            f"{path} does not fit {type(module).__name__}: missing tensors {missing[:5]}, "
+            f"unexpected tensors {unexpected[:5]}"
+        )
+    for key, value in tensors.items():
+        if value.shape != own[key].shape:
+            raise CheckpointError(
+                f"{path}: tensor {key!r} has shape {tuple(value.shape)}, the network expects "
+                f"{tuple(own[key].shape)} (was the manifest's config edited?)"
+            )
+    module.load_state_dict({k: v.to(own[k].dtype) for k, v in tensors.items()}, strict=True)
+    return module
+
+
+def build_backbone(spec: dict[str, Any], root: Path) -> nn.Module:
+    if spec["kind"] == "lite":
+        return LiteBackbone(dim=spec["dim"], widths=tuple(spec["widths"]))
+    if spec["kind"] == "dinov3":
+        path = Path(spec["path"])
+        return load_dinov3(path if path.is_absolute() else root / path)
+    raise CheckpointError(f"{root / MANIFEST}: unknown backbone kind {spec['kind']!r}")
+
+
+def read_manifest(root: Path) -> dict[str, Any]:
+    path = root / MANIFEST
+    if not root.is_dir():
+        raise CheckpointError(
+            f"weights directory {root} does not exist; pass --weights DIR (a GHOST weights folder), "
+            "or create random ones with `ghost init-weights --out DIR`"
+        )
+    if not path.is_file():
+        raise CheckpointError(f"{root} is not a GHOST weights directory: {path} is missing")
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as error:
+        raise CheckpointError(f"{path} is not valid JSON: {error}") from error
+    version = manifest.get("format_version")
+    if version != FORMAT_VERSION:
+        raise CheckpointError(f"{path} has format_version {version!r}; this GHOST reads version {FORMAT_VERSION}")
+    for key in ("size", "backbone", "stages", "provenance"):
+        if key not in manifest:
+            raise CheckpointError(f"{path} lacks the {key!r} entry")
+    return manifest
+
+
+def load_stages(root: str | Path, *, dinov3: str | Path | None = None) -> tuple[nn.Module, dict[str, nn.Module], dict[str, Any]]:
+    """Load the backbone and the four networks of a weights directory, in eval mode.
+
+    Args:
+        dinov3: overrides the manifest's DINOv3 path (full size only).
+
+    Returns:
+        (backbone, {stage name: network}, manifest)
+    """
+    root = Path(root)
+    manifest = read_manifest(root)
+    backbone_spec = dict(manifest["backbone"])
+    if dinov3 is not None:
+        backbone_spec = {"kind": "dinov3", "path": str(Path(dinov3).resolve())}
+    backbone = build_backbone(backbone_spec, root)
+    if backbone_spec["kind"] == "lite":
+        load_module(backbone, root / BACKBONE_FILE, manifest.get("sha256", {}).get(BACKBONE_FILE))
+    networks = {}
+    for name in NETWORKS:
+        entry = manifest["stages"].get(name)
+        if entry is None:
+            raise CheckpointError(f"{root / MANIFEST} has no entry for stage {name!r}")
+        try:
+            network = build_network(name, entry["config"])
+        except TypeError as error:
+            raise CheckpointError(f"{root / MANIFEST}: the config of stage {name!r} is invalid: {error}") from error
+        load_module(network, root / entry["file"], manifest.get("sha256", {}).get(entry["file"]))
+        networks[name] = network.eval()
+    return backbone.eval(), networks, manifest
+
+
+def save_stages(
+    root: str | Path,
+    *,
+    size: Literal["lite", "full"],
+    backbone_spec: dict[str, Any],
+    backbone: nn.Module | None,
+    networks: dict[str, nn.Module],
+    provenance: dict[str, Any],
+    dtype: torch.dtype | None = None,
+) -> Path:
+    """Write a weights directory (manifest last, so a half-written directory never looks complete)."""
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    hashes = {}
+    if backbone_spec["kind"] == "lite":
+        assert backbone is not None, "the lite backbone's weights belong in the checkpoint"
+        hashes[BACKBONE_FILE] = save_module(backbone, root / BACKBONE_FILE, dtype=dtype)
+    stages = {}
+    for name in NETWORKS:
+        file = f"{name}.safetensors"
+        hashes[file] = save_module(networks[name], root / file, dtype=dtype)
+        stages[name] = {"config": dataclasses.asdict(networks[name].config), "file": file}
+    manifest = {
+        "format_version": FORMAT_VERSION,
+        "size": size,
+        "backbone": backbone_spec,
+        "stages": stages,
+        "provenance": provenance,
+        "sha256": hashes,
+    }
+    (root / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+    return root
+
+
+def init_weights(
+    root: str | Path,
+    *,
+    size: Literal["lite", "full"] = "lite",
+    dinov3: str | Path | None = None,
+    seed: int = 0,
+) -> Path:
+    """Write randomly initialised weights, marked untrained.
+
+    For ``full`` without ``dinov3``, a DINOv3 ViT-S/16 with random weights (the real architecture) is
+    saved under ``DIR/dinov3`` so the whole full path runs offline; pass a real DINOv3 folder for
+    meaningful features.
+    """
+    root = Path(root)
+    torch.manual_seed(seed)
+    if size == "lite":
+        backbone: nn.Module | None = LiteBackbone(dim=LITE_BACKBONE_DIM)
+        backbone_spec: dict[str, Any] = {"kind": "lite", "dim": backbone.dim, "widths": list(backbone.widths)}
+        dino_dim = backbone.dim
+    elif size == "full":
+        if dinov3 is None:
+            from transformers import DINOv3ViTConfig, DINOv3ViTModel
+
+            # ViT-S/16 as released: 384 wide, 12 blocks, 6 heads, 4 register tokens, gated MLP off.
+            config = DINOv3ViTConfig(num_register_tokens=4, image_size=256)
+            DINOv3ViTModel(config).save_pretrained(root / "dinov3")
+            backbone_spec = {"kind": "dinov3", "path": "dinov3"}
+        else:
+            backbone_spec = {"kind": "dinov3", "path": str(Path(dinov3).resolve())}
+        backbone = None
+        dino_dim = build_backbone(backbone_spec, root).dim
+    else:
+        raise ValueError(f"size must be 'lite' or 'full', not {size!r}")
+    networks = {name: build_network(name, preset_config(name, size, dino_dim)) for name in NETWORKS}
+    provenance = {
+        "trained": False,
+        "note": "randomly initialised by `ghost init-weights`; outputs are meaningless",
+        "seed": seed,
+        "steps": 0,
+        "data": None,
+        "random_dinov3": size == "full" and dinov3 is None,
+    }
+    return save_stages(
+        root, size=size, backbone_spec=backbone_spec, backbone=backbone, networks=networks, provenance=provenance
+    )

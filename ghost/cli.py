@@ -1,0 +1,129 @@
+"""`ghost`: the library's command line (run, init-weights, eval, ...). Heavy imports happen inside each command."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def _error(message: str) -> None:
+    print(f"ghost: error: {message}", file=sys.stderr)
+
+
+def _write_png(path: Path, image) -> None:
+    import cv2
+
+    if not cv2.imwrite(str(path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR)):
+        raise OSError(f"could not write {path}")
+
+
+def save_run(layers, folder: Path) -> None:
+    """Write one image's layers as PNGs, ``layers.npz`` and the Fig. 1 strip ``figure.png``."""
+    import numpy as np
+
+    from ghost.visualize import figure_strip, layer_images
+
+    folder.mkdir(parents=True, exist_ok=True)
+    for stem, image in layer_images(layers).items():
+        _write_png(folder / f"{stem}.png", image)
+    _write_png(folder / "figure.png", figure_strip(layers))
+    arrays = layers.arrays()
+    np.savez_compressed(
+        folder / "layers.npz",
+        **{k: arrays[k] for k in ("mask", "alpha", "foreground", "normal", "confidence", "textured", "composite")},
+    )
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from ghost.checkpoint import CheckpointError
+    from ghost.data.io import read_image, read_mask
+    from ghost.pipeline import GhostPipeline
+
+    try:
+        pipeline = GhostPipeline.from_pretrained(args.weights, dinov3=args.dinov3, bf16=args.bf16)
+    except (CheckpointError, FileNotFoundError) as error:
+        _error(str(error))
+        return 2
+    if not pipeline.trained:
+        print("ghost: warning: these weights are untrained (random); the layers are meaningless", file=sys.stderr)
+    mask = None
+    if args.mask is not None:
+        try:
+            mask = read_mask(args.mask)
+        except (OSError, ValueError) as error:
+            _error(str(error))
+            return 2
+    failures = 0
+    names_seen: dict[str, int] = {}
+    for image_path in args.images:
+        try:
+            rgb = read_image(image_path)
+            if mask is not None and mask.shape != rgb.shape[:2]:
+                raise ValueError(
+                    f"mask {args.mask} is {mask.shape[1]}x{mask.shape[0]} but {image_path} is "
+                    f"{rgb.shape[1]}x{rgb.shape[0]}; they must be the same size"
+                )
+            layers = pipeline(rgb, mask=mask)
+        except (OSError, ValueError) as error:
+            _error(str(error))
+            failures += 1
+            continue
+        stem = Path(image_path).stem
+        names_seen[stem] = names_seen.get(stem, 0) + 1
+        folder = args.out / (stem if names_seen[stem] == 1 else f"{stem}-{names_seen[stem]}")
+        save_run(layers, folder)
+        stages = ", ".join(f"{k} {v * 1000:.0f} ms" for k, v in layers.timings.items())
+        print(f"{image_path} -> {folder}  ({stages})")
+    return 1 if failures else 0
+
+
+def cmd_init_weights(args: argparse.Namespace) -> int:
+    from ghost.checkpoint import init_weights
+
+    root = init_weights(args.out, size=args.size, dinov3=args.dinov3, seed=args.seed)
+    print(f"wrote randomly initialised {args.size} weights (marked untrained) to {root}")
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from ghost.evaluate import run_eval_command
+
+    return run_eval_command(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="ghost", description=__doc__)
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    run = commands.add_parser("run", help="run GHOST on images and write every layer")
+    run.add_argument("images", nargs="+", type=Path, help="PNG, JPEG, WEBP or EXR images")
+    run.add_argument("--mask", type=Path, help="a mask PNG (same size as the images) replacing TransDINO")
+    run.add_argument("--weights", type=Path, help="GHOST weights directory (default: the embedded GHOST-lite)")
+    run.add_argument("--dinov3", type=Path, help="local DINOv3 folder (full-size weights only)")
+    run.add_argument("--bf16", action="store_true", help="bf16 autocast (fast on CPUs with AMX)")
+    run.add_argument("--out", type=Path, required=True, help="output folder: one subfolder per image")
+    run.set_defaults(handler=cmd_run)
+
+    init = commands.add_parser("init-weights", help="write randomly initialised weights (marked untrained)")
+    init.add_argument("--size", choices=("lite", "full"), default="lite")
+    init.add_argument("--dinov3", type=Path, help="local DINOv3 folder for --size full")
+    init.add_argument("--seed", type=int, default=0)
+    init.add_argument("--out", type=Path, required=True)
+    init.set_defaults(handler=cmd_init_weights)
+
+    from ghost.evaluate import add_eval_arguments
+
+    evaluate = commands.add_parser("eval", help="score raw vs GHOST depth against ground truth")
+    add_eval_arguments(evaluate)
+    evaluate.set_defaults(handler=cmd_eval)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.handler(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,202 @@
+"""GhostPipeline: run the backbone and the four stages on one image and return GhostLayers.
+
+The order is the paper's (Sec. 3.1): TransDINO gives the mask; TransDecomp, on RGB and mask, gives
+alpha and the grey foreground F; DAF-Net, on RGB, mask, alpha and F plus the DINO features, gives unit
+normals and their vMF concentration; GeoSemTransNet repaints the object from RGB, F and alpha,
+conditioned on normals, mask and F x alpha. The backbone runs once and its features feed TransDINO,
+DAF-Net and GeoSemTransNet.
+
+Networks run at ``model_size`` (256x256, the paper's size, whatever the input's aspect ratio); every
+output is resized back to the input resolution. Overrides reproduce the paper's ablations (Table 5):
+a given mask skips TransDINO, given normals skip DAF-Net, and ``skip`` drops TransDecomp (alpha = F = 0)
+or DAF-Net (normals = 0). Stages that did not run have confidence 0, which means "no estimate".
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Collection
+from contextlib import contextmanager, nullcontext
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ghost.checkpoint import default_weights_dir, load_stages
+from ghost.layers import GhostLayers, Override
+
+MODEL_SIZE = (256, 256)
+SKIPPABLE = frozenset({"transdecomp", "dafnet"})
+MASK_THRESHOLD = 0.5
+
+
+def _to_tensor(image: np.ndarray) -> torch.Tensor:
+    """(H, W) or (H, W, C) float array -> (1, C, H, W) float32 tensor."""
+    array = np.asarray(image, dtype=np.float32)
+    if array.ndim == 2:
+        array = array[..., None]
+    return torch.from_numpy(np.ascontiguousarray(array.transpose(2, 0, 1)))[None]
+
+
+def _to_numpy(tensor: torch.Tensor) -> np.ndarray:
+    """(1, C, H, W) tensor -> (H, W) when C == 1, else (H, W, C), float32."""
+    array = tensor[0].float().permute(1, 2, 0).cpu().numpy()
+    return array[..., 0] if array.shape[-1] == 1 else array
+
+
+def _resize(tensor: torch.Tensor, size: tuple[int, int], mode: str = "bilinear") -> torch.Tensor:
+    if tuple(tensor.shape[-2:]) == tuple(size):
+        return tensor
+    if mode == "nearest":
+        return F.interpolate(tensor, size=size, mode="nearest-exact")
+    # Antialias when shrinking so a 40-megapixel photo does not alias into the 256x256 input.
+    return F.interpolate(tensor.float(), size=size, mode=mode, align_corners=False, antialias=True)
+
+
+class GhostPipeline:
+    """The four GHOST stages behind one call: ``pipeline(rgb) -> GhostLayers``."""
+
+    def __init__(
+        self,
+        backbone: nn.Module,
+        networks: dict[str, nn.Module],
+        *,
+        model_size: tuple[int, int] = MODEL_SIZE,
+        trained: bool = True,
+        manifest: dict | None = None,
+        bf16: bool = False,
+    ) -> None:
+        self.backbone = backbone.eval()
+        self.networks = {name: network.eval() for name, network in networks.items()}
+        self.model_size = tuple(model_size)
+        self.trained = trained
+        self.manifest = manifest or {}
+        self.bf16 = bf16
+
+    @classmethod
+    def from_pretrained(
+        cls,
+        weights: str | Path | None = None,
+        *,
+        dinov3: str | Path | None = None,
+        bf16: bool = False,
+    ) -> GhostPipeline:
+        """Load a weights directory (default: the embedded GHOST-lite in assets/)."""
+        backbone, networks, manifest = load_stages(weights or default_weights_dir(), dinov3=dinov3)
+        trained = bool(manifest["provenance"].get("trained", False))
+        return cls(backbone, networks, trained=trained, manifest=manifest, bf16=bf16)
+
+    @contextmanager
+    def _precision(self) -> Iterator[None]:
+        context = torch.autocast("cpu", dtype=torch.bfloat16) if self.bf16 else nullcontext()
+        with torch.inference_mode(), context:
+            yield
+
+    def __call__(
+        self,
+        rgb: np.ndarray,
+        *,
+        mask: np.ndarray | None = None,
+        normals: np.ndarray | None = None,
+        skip: Collection[str] = (),
+    ) -> GhostLayers:
+        """Run GHOST on one image.
+
+        Args:
+            rgb: (H, W, 3) float32 in [0, 1].
+            mask: optional (H, W) bool; replaces TransDINO's mask.
+            normals: optional (H, W, 3) unit normals (OpenCV camera frame); replace DAF-Net's.
+            skip: stages to drop, a subset of {"transdecomp", "dafnet"} (the paper's ablations).
+        """
+        rgb = np.asarray(rgb, dtype=np.float32)
+        if rgb.ndim != 3 or rgb.shape[2] != 3:
+            raise ValueError(f"rgb must be (H, W, 3), got shape {rgb.shape}")
+        size = rgb.shape[:2]
+        for name, given, ndim in (("mask", mask, 2), ("normals", normals, 3)):
+            if given is not None and tuple(np.shape(given)[:2]) != size:
+                raise ValueError(f"{name} has size {np.shape(given)[:2]}, the image is {size}: they must match")
+        unknown = set(skip) - SKIPPABLE
+        if unknown:
+            raise ValueError(f"cannot skip {sorted(unknown)}; skippable stages are {sorted(SKIPPABLE)}")
+
+        timings: dict[str, float] = {}
+        overrides: dict[str, Override] = {}
+
+        @contextmanager
+        def timed(stage: str) -> Iterator[None]:
+            start = time.perf_counter()
+            yield
+            timings[stage] = time.perf_counter() - start
+
+        with self._precision():
+            image = _resize(_to_tensor(rgb), self.model_size).clamp(0, 1)
+            with timed("backbone"):
+                features = self.backbone(image)
+
+            if mask is None:
+                with timed("transdino"):
+                    logits = self.networks["transdino"](image, features)
+                prob_small = torch.sigmoid(logits.float())
+                full_prob = _resize(prob_small, size)
+                full_mask = full_prob > MASK_THRESHOLD
+                mask_small = (prob_small > MASK_THRESHOLD).float()
+            else:
+                overrides["transdino"] = "given"
+                full_mask = _to_tensor(np.asarray(mask, dtype=bool).astype(np.float32)) > 0.5
+                full_prob = full_mask.float()
+                mask_small = (_resize(full_mask.float(), self.model_size) > 0.5).float()
+
+            if "transdecomp" in skip:
+                overrides["transdecomp"] = "skipped"
+                alpha_small = foreground_small = torch.zeros_like(mask_small)
+            else:
+                with timed("transdecomp"):
+                    alpha_small, foreground_small = self.networks["transdecomp"](image, mask_small)
+
+            if normals is not None:
+                overrides["dafnet"] = "given"
+                normal_full = _to_tensor(normals)
+                normal_small = F.normalize(_resize(normal_full, self.model_size), dim=1)
+                kappa_small = torch.zeros_like(mask_small)
+            elif "dafnet" in skip:
+                overrides["dafnet"] = "skipped"
+                normal_full = None
+                normal_small = torch.zeros_like(image)
+                kappa_small = torch.zeros_like(mask_small)
+            else:
+                with timed("dafnet"):
+                    normal_small, kappa_small = self.networks["dafnet"](
+                        image, mask_small, alpha_small, foreground_small, features
+                    )
+                normal_full = None
+
+            with timed("geosemtransnet"):
+                textured_small = self.networks["geosemtransnet"](
+                    image, foreground_small, alpha_small, normal_small, mask_small, features
+                )
+
+        inside = full_mask.float()
+        if normal_full is None:
+            normal_full = F.normalize(_resize(normal_small.float(), size), dim=1)
+        rgb_full = _to_tensor(rgb)
+        textured = _resize(textured_small.float(), size).clamp(0, 1)
+        composite = torch.where(full_mask, textured, rgb_full)
+        return GhostLayers(
+            rgb=rgb,
+            mask_prob=_to_numpy(full_prob),
+            mask=_to_numpy(full_mask.float()) > 0.5,
+            alpha=_to_numpy(_resize(alpha_small.float(), size).clamp(0, 1) * inside),
+            foreground=_to_numpy(_resize(foreground_small.float(), size).clamp(0, 1) * inside),
+            normal=_to_numpy(normal_full * inside),
+            confidence=_to_numpy(_resize(kappa_small.float(), size).clamp(min=0) * inside),
+            textured=_to_numpy(textured),
+            composite=_to_numpy(composite),
+            input_size=(int(size[0]), int(size[1])),
+            model_size=(int(self.model_size[0]), int(self.model_size[1])),
+            timings=timings,
+            overrides=overrides,
+            trained=self.trained,
+        )

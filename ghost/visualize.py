@@ -1,0 +1,116 @@
+"""Turn layers into pictures: colour maps, normal maps, and the paper's Fig. 1 layer strip.
+
+All functions take float arrays in the project's conventions and return uint8 (H, W, 3) RGB images.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import cv2
+import numpy as np
+
+from ghost.layers import GhostLayers
+
+FIG1_CAPTIONS = ("RGB", "Mask", "Alpha", "Foreground x Alpha", "Normals", "Confidence", "Textured", "Composite")
+
+
+def to_uint8(image: np.ndarray) -> np.ndarray:
+    """[0, 1] float (H, W) or (H, W, 3) -> uint8 (H, W, 3)."""
+    image = np.clip(np.nan_to_num(image), 0.0, 1.0)
+    if image.ndim == 2:
+        image = np.repeat(image[..., None], 3, axis=2)
+    return (image * 255.0 + 0.5).astype(np.uint8)
+
+
+def colormap(
+    values: np.ndarray,
+    *,
+    vmin: float | None = None,
+    vmax: float | None = None,
+    valid: np.ndarray | None = None,
+    cmap: int = cv2.COLORMAP_TURBO,
+) -> np.ndarray:
+    """Colour-map a scalar field; pixels outside ``valid`` are black.
+
+    Pass the same ``vmin``/``vmax`` to several calls for a shared colour scale (raw vs GHOST depth);
+    by default the 2nd and 98th percentiles of the valid values are used.
+    """
+    values = np.asarray(values, dtype=np.float32)
+    valid = np.isfinite(values) if valid is None else (valid & np.isfinite(values))
+    if not valid.any():
+        return np.zeros((*values.shape, 3), np.uint8)
+    if vmin is None or vmax is None:
+        lo, hi = np.percentile(values[valid], [2, 98])
+        vmin = lo if vmin is None else vmin
+        vmax = hi if vmax is None else vmax
+    scaled = (values - vmin) / max(vmax - vmin, 1e-12)
+    grey = (np.clip(np.nan_to_num(scaled), 0, 1) * 255).astype(np.uint8)
+    coloured = cv2.cvtColor(cv2.applyColorMap(grey, cmap), cv2.COLOR_BGR2RGB)
+    coloured[~valid] = 0
+    return coloured
+
+
+def normal_to_rgb(normal: np.ndarray) -> np.ndarray:
+    """Unit normals (OpenCV camera frame) -> the usual normal-map colours.
+
+    Shown as x right, y up, z towards the viewer mapped to RGB, i.e. (n_x, -n_y, -n_z) * 0.5 + 0.5, so
+    pictures match ClearGrasp's and the paper's. Zero normals (no estimate) are black.
+    """
+    shown = normal * np.array([1.0, -1.0, -1.0], np.float32) * 0.5 + 0.5
+    shown[np.linalg.norm(normal, axis=-1) < 1e-6] = 0.0
+    return to_uint8(shown)
+
+
+def layer_images(layers: GhostLayers) -> dict[str, np.ndarray]:
+    """The Fig. 1 panels as uint8 RGB images, keyed by file stem."""
+    kappa = layers.confidence
+    inside = layers.mask & (kappa > 0)
+    return {
+        "rgb": to_uint8(layers.rgb),
+        "mask": to_uint8(layers.mask.astype(np.float32)),
+        "alpha": to_uint8(layers.alpha),
+        "foreground": to_uint8(layers.foreground_times_alpha),
+        "normal": normal_to_rgb(layers.normal),
+        # log kappa: the concentration spans orders of magnitude.
+        "confidence": colormap(np.log(np.maximum(kappa, 1e-6)), valid=inside, cmap=cv2.COLORMAP_VIRIDIS),
+        "textured": to_uint8(layers.textured),
+        "composite": to_uint8(layers.composite),
+    }
+
+
+def caption(image: np.ndarray, text: str, *, band: int = 28) -> np.ndarray:
+    """Put ``text`` in a white band under ``image``."""
+    h, w = image.shape[:2]
+    out = np.full((h + band, w, 3), 255, np.uint8)
+    out[:h] = image
+    scale = band / 40.0
+    (tw, th), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    org = (max((w - tw) // 2, 2), h + (band + th) // 2)
+    cv2.putText(out, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 1, cv2.LINE_AA)
+    return out
+
+
+def strip(images: Sequence[np.ndarray], captions: Sequence[str], *, height: int = 192, gap: int = 4) -> np.ndarray:
+    """Lay captioned images side by side at a common height, like a row of the paper's figures."""
+    tiles = []
+    for image, text in zip(images, captions):
+        h, w = image.shape[:2]
+        resized = cv2.resize(image, (max(1, round(w * height / h)), height), interpolation=cv2.INTER_AREA)
+        tiles.append(caption(resized, text))
+        tiles.append(np.full((tiles[-1].shape[0], gap, 3), 255, np.uint8))
+    return np.concatenate(tiles[:-1], axis=1)
+
+
+def figure_strip(layers: GhostLayers, *, height: int = 192) -> np.ndarray:
+    """The paper's Fig. 1 top row (plus the composite), captioned; marked when the weights are untrained."""
+    panels = layer_images(layers)
+    captions = list(FIG1_CAPTIONS)
+    for stage, how in layers.overrides.items():
+        index = {"transdino": 1, "transdecomp": 2, "dafnet": 4}.get(stage)
+        if index is not None:
+            captions[index] += f" ({how})"
+    figure = strip(list(panels.values()), captions, height=height)
+    if not layers.trained:
+        figure = caption(figure, "UNTRAINED WEIGHTS: random initialisation, outputs are meaningless", band=32)
+    return figure
