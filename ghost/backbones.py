@@ -83,8 +83,9 @@ class DINOv3Backbone(nn.Module):
         rgb = _pad_to_patch_multiple(rgb)
         gh, gw = rgb.shape[-2] // PATCH_SIZE, rgb.shape[-1] // PATCH_SIZE
         out = self.model(pixel_values=self.normalise(rgb), output_hidden_states=True)
-        hidden = list(out.hidden_states)
-        hidden[-1] = out.last_hidden_state  # the final layer norm is applied only to the last output
+        # transformers applies the final layer norm only to last_hidden_state; DINOv3's own dense heads
+        # normalise every intermediate layer they read (get_intermediate_layers(norm=True)), so do we.
+        hidden = [self.model.norm(h) for h in out.hidden_states]
 
         def to_grid(tokens: torch.Tensor) -> torch.Tensor:
             patches = tokens[:, self.num_prefix_tokens :]

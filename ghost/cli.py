@@ -117,6 +117,10 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate = commands.add_parser("eval", help="score raw vs GHOST depth against ground truth")
     add_eval_arguments(evaluate)
     evaluate.set_defaults(handler=cmd_eval)
+
+    from ghost.train.cli import add_train_arguments
+
+    add_train_arguments(commands)
     return parser
 
 

@@ -162,6 +162,20 @@ def _difference(points: np.ndarray, valid: np.ndarray, b: int, axis: int) -> tup
     return p_f - p_b, has_f | has_b
 
 
+def point_normals(points: np.ndarray, k: int = 16) -> np.ndarray:
+    """Unoriented unit normals (N, 3) of a point cloud: the least-variance axis of each point's k neighbours."""
+    from scipy.spatial import cKDTree
+
+    points = np.asarray(points, dtype=np.float64)
+    k = min(k, len(points))
+    if k < 3:
+        return np.zeros_like(points)  # a plane needs three points; zero normals score 90 degrees
+    _, neighbours = cKDTree(points).query(points, k=k)
+    local = points[neighbours] - points[neighbours].mean(axis=1, keepdims=True)
+    _, vectors = np.linalg.eigh(np.einsum("nki,nkj->nij", local, local))
+    return vectors[:, :, 0]  # eigh sorts eigenvalues ascending
+
+
 # --- alignment --------------------------------------------------------------------------------
 
 
@@ -216,7 +230,7 @@ def align_depth(
 
 
 def save_point_cloud(path: str | Path, points: np.ndarray, colors: np.ndarray | None = None) -> Path:
-    """Write a coloured point cloud, chosen by extension: ``.ply`` (open3d) or ``.glb`` (trimesh).
+    """Write a coloured point cloud, chosen by extension: binary ``.ply`` or ``.glb`` (both via trimesh).
 
     Args:
         points: (N, 3) or (H, W, 3) in the OpenCV camera frame; all-zero and non-finite points
@@ -224,31 +238,25 @@ def save_point_cloud(path: str | Path, points: np.ndarray, colors: np.ndarray | 
         colors: same leading shape, RGB float in [0, 1] or uint8.
     PLY keeps the OpenCV coordinates. GLB is rotated 180 degrees about x into glTF's y-up,
     z-towards-viewer frame, so that glTF viewers show the scene upright.
+    (trimesh rather than open3d: open3d's wheel needs system libraries, e.g. libusb, that a bare
+    machine may lack, and it is not needed for writing.)
     """
+    import trimesh
+
     path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in (".ply", ".glb"):
+        raise ValueError(f"unknown point-cloud format {suffix!r} for {path}; use .ply or .glb")
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     keep = np.isfinite(points).all(axis=1) & np.any(points != 0, axis=1)
     points = points[keep]
-    rgb = None
+    rgba = None
     if colors is not None:
         colors = np.asarray(colors).reshape(-1, 3)[keep]
-        rgb = colors / 255.0 if colors.dtype == np.uint8 else np.clip(colors.astype(np.float64), 0, 1)
+        rgb = colors if colors.dtype == np.uint8 else np.round(np.clip(colors, 0, 1) * 255).astype(np.uint8)
+        rgba = np.concatenate([rgb, np.full((len(rgb), 1), 255, np.uint8)], axis=1)
     path.parent.mkdir(parents=True, exist_ok=True)
-    suffix = path.suffix.lower()
-    if suffix == ".ply":
-        import open3d as o3d
-
-        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-        if rgb is not None:
-            cloud.colors = o3d.utility.Vector3dVector(rgb)
-        if not o3d.io.write_point_cloud(str(path), cloud):
-            raise OSError(f"open3d could not write {path}")
-    elif suffix == ".glb":
-        import trimesh
-
-        rgba = None if rgb is None else np.concatenate([(rgb * 255).round(), np.full((len(rgb), 1), 255)], 1)
-        cloud = trimesh.PointCloud(points * np.array([1.0, -1.0, -1.0]), colors=rgba)
-        trimesh.Scene(cloud).export(str(path), file_type="glb")
-    else:
-        raise ValueError(f"unknown point-cloud format {suffix!r} for {path}; use .ply or .glb")
+    if suffix == ".glb":
+        points = points * np.array([1.0, -1.0, -1.0])
+    trimesh.PointCloud(points, colors=rgba).export(str(path), file_type=suffix[1:])
     return path

@@ -149,3 +149,30 @@ def read_cleargrasp_normals(path: str | Path) -> np.ndarray:
     norm = np.linalg.norm(normals, axis=2, keepdims=True)
     valid = np.isfinite(norm) & (norm > 0.5)  # float16 unit vectors are far from 0; anything else is a hole
     return np.where(valid, normals / np.where(valid, norm, 1.0), 0.0).astype(np.float32)
+
+
+def write_depth(path: str | Path, depth: np.ndarray) -> Path:
+    """Write a depth map (H, W) in metres as ``.npy`` (float32), ``.exr`` (float32, one channel Y)
+    or ``.png`` (16-bit millimetres, rounded; depths over 65.535 m become 0, i.e. invalid)."""
+    path = Path(path)
+    depth = np.asarray(depth, dtype=np.float32)
+    if depth.ndim != 2:
+        raise ValueError(f"depth must be (H, W), got {depth.shape}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    suffix = path.suffix.lower()
+    if suffix == ".npy":
+        np.save(path, depth)
+    elif suffix == ".exr":
+        import OpenEXR
+
+        header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+        with OpenEXR.File(header, {"Y": depth}) as exr:
+            exr.write(str(path))
+    elif suffix == ".png":
+        mm = np.round(np.nan_to_num(depth, nan=0.0, posinf=0.0) * 1000.0)
+        mm[(mm < 0) | (mm > 65535)] = 0
+        if not cv2.imwrite(str(path), mm.astype(np.uint16)):
+            raise OSError(f"cannot write {path}")
+    else:
+        raise ValueError(f"unknown depth format {suffix!r} for {path}; expected one of {DEPTH_SUFFIXES}")
+    return path

@@ -90,7 +90,8 @@ class Sample:
                 interp = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
                 changes[f] = cv2.resize(a, (width, height), interpolation=interp)
             else:
-                out = cv2.resize(a.astype(np.uint8) if f == "mask" else a, (width, height), interpolation=cv2.INTER_NEAREST)
+                source = a.astype(np.uint8) if f == "mask" else a  # cv2 cannot resize bool
+                out = cv2.resize(source, (width, height), interpolation=cv2.INTER_NEAREST)
                 changes[f] = out.astype(bool) if f == "mask" else out
         if self.K is not None:
             changes["K"] = geometry.scale_intrinsics(self.K, width / w, height / h)

@@ -1,0 +1,159 @@
+"""Per-stage latency of the GHOST pipeline at 256x256, batch 1, for lite and full, fp32 and bf16.
+
+Each stage's FLOPs (torch's FlopCounterMode) and this machine's measured matmul throughput are printed
+beside its time, so the table shows how far each stage is from the floor (FLOPs / throughput). The peak
+memory of a 1280x720 photo through the full pipeline is measured in a fresh subprocess.
+
+    python benchmarks/pipeline_speed.py [--repeats 20] [--json PATH]
+
+Full-size weights are random (a DINOv3 ViT-S/16 and ResNet-34 of the real shapes): speed does not
+depend on the values.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from ghost.checkpoint import init_weights
+from ghost.pipeline import GhostPipeline
+
+SIZE = 256
+STAGES = ("backbone", "transdino", "transdecomp", "dafnet", "geosemtransnet")
+
+
+def matmul_gflops(dtype: torch.dtype, n: int = 2048, repeats: int = 10) -> float:
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
+    for _ in range(2):
+        a @ b
+    start = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    return 2 * n**3 * repeats / (time.perf_counter() - start) / 1e9
+
+
+def stage_calls(pipeline: GhostPipeline):
+    """Each stage as a zero-argument callable on fixed 256x256 inputs (the pipeline's own networks)."""
+    image = torch.rand(1, 3, SIZE, SIZE)
+    mask = (torch.rand(1, 1, SIZE, SIZE) > 0.5).float()
+    with torch.inference_mode():
+        features = pipeline.backbone(image)
+        alpha, foreground = pipeline.networks["transdecomp"](image, mask)
+        normal, _ = pipeline.networks["dafnet"](image, mask, alpha, foreground, features)
+    nets = pipeline.networks
+    return {
+        "backbone": lambda: pipeline.backbone(image),
+        "transdino": lambda: nets["transdino"](image, features),
+        "transdecomp": lambda: nets["transdecomp"](image, mask),
+        "dafnet": lambda: nets["dafnet"](image, mask, alpha, foreground, features),
+        "geosemtransnet": lambda: nets["geosemtransnet"](image, foreground, alpha, normal, mask, features),
+    }
+
+
+def time_call(call, bf16: bool, repeats: int) -> float:
+    context = torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16)
+    with torch.inference_mode(), context:
+        for _ in range(3):
+            call()
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            call()
+            times.append(time.perf_counter() - start)
+    return float(np.median(times))
+
+
+def count_flops(call) -> int:
+    with torch.inference_mode(), FlopCounterMode(display=False) as counter:
+        call()
+    return counter.get_total_flops()
+
+
+def end_to_end(pipeline: GhostPipeline, repeats: int) -> float:
+    """The whole pipeline call on a 256x256 image (includes resizing and NumPy conversion)."""
+    rgb = np.random.default_rng(0).random((SIZE, SIZE, 3), dtype=np.float32)
+    for _ in range(3):
+        pipeline(rgb)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        pipeline(rgb)
+        times.append(time.perf_counter() - start)
+    return float(np.median(times))
+
+
+def peak_memory_child(weights: str) -> None:
+    """Run in a subprocess: one 1280x720 photo through the pipeline; print peak RSS in MiB."""
+    pipeline = GhostPipeline.from_pretrained(weights)
+    pipeline(np.random.default_rng(0).random((720, 1280, 3), dtype=np.float32))
+    print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--json", type=Path, help="write the numbers as JSON")
+    parser.add_argument("--peak-memory-child", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.peak_memory_child:
+        peak_memory_child(args.peak_memory_child)
+        return
+
+    torch.manual_seed(0)
+    throughput = {"fp32": matmul_gflops(torch.float32), "bf16": matmul_gflops(torch.bfloat16)}
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
+    print(f"matmul throughput (2048^3): fp32 {throughput['fp32']:.0f} GFLOP/s, bf16 {throughput['bf16']:.0f} GFLOP/s\n")
+    results: dict = {"matmul_gflops": throughput}
+    header = f"| size | dtype | {' | '.join(STAGES)} | total (sum) | pipeline call |"
+    print(header)
+    print("|" + "---|" * (header.count("|") - 1))
+    with tempfile.TemporaryDirectory() as tmp:
+        for size in ("lite", "full"):
+            weights = init_weights(Path(tmp) / size, size=size)
+            pipeline = GhostPipeline.from_pretrained(weights)
+            calls = stage_calls(pipeline)
+            flops = {name: count_flops(call) for name, call in calls.items()}
+            for dtype in ("fp32", "bf16"):
+                bf16 = dtype == "bf16"
+                times = {name: time_call(call, bf16, args.repeats) for name, call in calls.items()}
+                pipeline.bf16 = bf16
+                total_call = end_to_end(pipeline, args.repeats)
+                cells = [
+                    f"{times[s] * 1000:.1f} ms ({flops[s] / 1e9:.2f} GF, floor {flops[s] / throughput[dtype] / 1e6:.1f} ms)"
+                    for s in STAGES
+                ]
+                total = sum(times.values())
+                print(f"| {size} | {dtype} | {' | '.join(cells)} | {total * 1000:.1f} ms | {total_call * 1000:.1f} ms |")
+                results.setdefault(size, {})[dtype] = {
+                    "total_s": total_call,
+                    "stages_s": times,
+                    "stage_gflops": {k: v / 1e9 for k, v in flops.items()},
+                }
+        peaks = {}
+        for size in ("lite", "full"):
+            out = subprocess.run(
+                [sys.executable, __file__, "--peak-memory-child", str(Path(tmp) / size)],
+                capture_output=True, text=True, check=True,
+            )
+            peaks[size] = float(out.stdout.strip().splitlines()[-1])
+            results[size]["peak_rss_mib_1280x720"] = peaks[size]
+    print(
+        f"\npeak RSS of one 1280x720 photo through the pipeline (whole process, fp32): "
+        f"lite {peaks['lite']:.0f} MiB, full {peaks['full']:.0f} MiB"
+    )
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()

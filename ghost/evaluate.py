@@ -1,0 +1,312 @@
+"""``ghost eval``: score a depth model on raw photos and on their GHOST composites (the paper's Table 2).
+
+For each frame the depth model sees the raw image (row ``raw``), the GHOST composite (``ghost``),
+the painted ground-truth image where the dataset has one (``opaque``, an upper bound) and, with
+``ablate``, the composites of the paper's Table 5 configurations. A relative (non-metric) prediction
+is aligned to the ground-truth depth by the same fit for every row (``geometry.align_depth`` over all
+pixels with valid ground truth). Depth metrics, and normal metrics of the point cloud back-projected
+with the frame's K, are computed inside the ground-truth mask (``ghost.metrics``).
+
+Each row's metric dict holds the depth keys as ``depth_metrics`` names them (``rmse``, ``rel``, ``mae``,
+``delta_1.01`` ...) and the normal keys prefixed with ``normal_`` (``normal_mean`` ... ``normal_within_30``).
+The summary is the mean over frames of the per-frame metrics (each frame weighs the same; a frame
+whose region is empty is left out of that mean). A frame that fails in any row is reported and left
+out of every row, so that the rows compare the same frames.
+
+Files written to ``out``: summary.json (row -> metrics; NaN as null), summary.md (Table 2's layout),
+summary.csv, frames.csv (one line per frame and row, with the alignment's scale and shift, and one
+line with the error for a failed frame) and stages.json (per-stage scores of the pipeline against
+the ground truth: TransDINO mIoU, DAF-Net normals, TransDecomp reconstruction L1).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ghost import geometry, metrics
+from ghost.data import Sample, open_dataset
+from ghost.downstream.base import DepthModel, DepthPrediction
+
+# Table 5: which stages each ablation row leaves out.
+ABLATIONS: dict[str, tuple[str, ...]] = {
+    "tdino+gstnet": ("transdecomp", "dafnet"),
+    "tdino+daf+gstnet": ("transdecomp",),
+    "tdino+tdecomp+gstnet": ("dafnet",),
+}
+ROW_ORDER = ("raw", *ABLATIONS, "ghost", "opaque")
+LABELS = {
+    "raw": "{model}",
+    "tdino+gstnet": "{model} w/ TDINO + GSTNet",
+    "tdino+daf+gstnet": "{model} w/ TDINO + DAF + GSTNet",
+    "tdino+tdecomp+gstnet": "{model} w/ TDINO + TDecomp + GSTNet",
+    "ghost": "{model} + GHOST",
+    "opaque": "{model} on the painted objects (upper bound)",
+}
+# align name -> (align_depth mode, robust); None = use the prediction as it is.
+ALIGNMENTS: dict[str, tuple[str, bool] | None] = {
+    "scale_shift": ("scale_shift", False),
+    "scale": ("scale", False),
+    "scale_shift_median": ("scale_shift", True),
+    "scale_median": ("scale", True),
+    "none": None,
+}
+NORMAL_COLUMNS = tuple(f"normal_{k}" for k in metrics.NORMAL_KEYS)
+METRIC_COLUMNS = metrics.DEPTH_KEYS + NORMAL_COLUMNS
+TABLE_HEADER = ("RMSE ↓", "REL ↓", "MAE ↓", "δ1.01 ↑", "δ1.03 ↑", "δ1.05 ↑", "δ1.10 ↑", "δ1.25 ↑",
+                "Mean ↓", "Median ↓", "RMSE ↓", "11.25° ↑", "22.5° ↑", "30° ↑")  # fmt: skip
+
+Pipeline = Callable[..., Any]  # GhostPipeline or anything called as pipeline(rgb, skip=...) -> GhostLayers
+
+
+def evaluate(
+    data: str | Path | Sequence[Sample],
+    depth_model: DepthModel,
+    pipeline: Pipeline | None,
+    out: str | Path,
+    *,
+    ablate: bool = False,
+    limit: int | None = None,
+    align: str = "scale_shift",
+    normal_baseline: int | None = None,
+    progress: bool = True,
+) -> dict[str, dict[str, float]]:
+    """Score ``depth_model`` on each frame's raw and GHOST images; write the files; return the summary.
+
+    Args:
+        data: a dataset folder (``open_dataset``) or a sequence of Samples with rgb, depth, mask and K.
+        pipeline: ``GhostPipeline`` or a callable with its signature; None scores only raw and opaque.
+        align: how a non-metric prediction is fitted to the ground truth, one of ``ALIGNMENTS``.
+        normal_baseline: pixels between neighbours for normals from depth; default
+            max(1, round(min(H, W) / 128)): 2 px at 256 x 192, 6 px at 1280 x 720, the baseline at which
+            the ground-truth depth of synth-v1 and ClearGrasp real best reproduces their stored normals.
+        progress: show a progress bar on stderr.
+    """
+    if align not in ALIGNMENTS:
+        raise ValueError(f"unknown alignment {align!r}; choose one of {', '.join(ALIGNMENTS)}")
+    frames = open_dataset(data) if isinstance(data, (str, Path)) else data
+    frames = frames[:limit] if limit is not None else frames
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    from tqdm import tqdm
+
+    rows: dict[str, list[dict[str, float]]] = {}
+    stages: dict[str, list[dict[str, float]]] = {}
+    lines: list[dict[str, Any]] = []
+    failures: list[tuple[str, str]] = []
+    bar = tqdm(range(len(frames)), desc="ghost eval", unit="frame", disable=not progress, file=sys.stderr)
+    for index in bar:
+        name = f"#{index}"
+        try:
+            sample = frames[index]
+            name = sample.name
+            scored, stage_scores = evaluate_frame(
+                sample, depth_model, pipeline, ablate=ablate, align=align, normal_baseline=normal_baseline
+            )
+        except Exception as error:  # one bad frame must not end a long evaluation
+            failures.append((name, f"{type(error).__name__}: {error}"))
+            bar.write(f"ghost eval: skipped frame {name}: {failures[-1][1]}", file=sys.stderr)
+            lines.append({"frame": name, "row": "", "error": failures[-1][1]})
+            continue
+        for row, (values, scale, shift) in scored.items():
+            rows.setdefault(row, []).append(values)
+            lines.append({"frame": name, "row": row, "scale": scale, "shift": shift, **values, "error": ""})
+        for stage, values in stage_scores.items():
+            stages.setdefault(stage, []).append(values)
+
+    summary = {row: mean_metrics(rows[row]) for row in ROW_ORDER if row in rows}
+    stage_summary = {stage: mean_metrics(values) for stage, values in stages.items()}
+    model_name = getattr(depth_model, "name", type(depth_model).__name__)
+    n_scored = len(frames) - len(failures)
+    notes = [f"{n_scored} of {len(frames)} frames scored; alignment: {align} (non-metric models only)."]
+    notes += [f"Skipped {name}: {reason}" for name, reason in failures]
+    if pipeline is not None and not getattr(pipeline, "trained", True):
+        notes.append("The GHOST weights are untrained (random): the GHOST rows are meaningless.")
+    write_json(out / "summary.json", summary)
+    (out / "summary.md").write_text(markdown_table(summary, model_name, notes))
+    summary_lines = [{"row": row, **values} for row, values in summary.items()]
+    write_csv(out / "summary.csv", summary_lines, ("row", *METRIC_COLUMNS))
+    frame_columns = ("frame", "row", "scale", "shift", *METRIC_COLUMNS, "error")
+    write_csv(out / "frames.csv", lines, frame_columns)
+    if stage_summary:
+        write_json(out / "stages.json", stage_summary)
+    return summary
+
+
+def evaluate_frame(
+    sample: Sample,
+    depth_model: DepthModel,
+    pipeline: Pipeline | None,
+    *,
+    ablate: bool = False,
+    align: str = "scale_shift",
+    normal_baseline: int | None = None,
+) -> tuple[dict[str, tuple[dict[str, float], float, float]], dict[str, dict[str, float]]]:
+    """One frame: {row: (metrics, scale, shift)} and {stage: metrics} (see ``evaluate``)."""
+    missing = [f for f in ("rgb", "depth", "mask", "K") if getattr(sample, f) is None]
+    if missing:
+        raise ValueError(f"frame {sample.name!r} has no {', '.join(missing)}: ghost eval needs ground truth")
+    images = {"raw": sample.rgb}
+    layers = None
+    if pipeline is not None:
+        layers = pipeline(sample.rgb)
+        images["ghost"] = layers.composite
+        if ablate:
+            images.update({row: pipeline(sample.rgb, skip=skip).composite for row, skip in ABLATIONS.items()})
+    if sample.opaque_rgb is not None:
+        images["opaque"] = sample.opaque_rgb
+    h, w = sample.size
+    baseline = normal_baseline or max(1, round(min(h, w) / 128))
+    scored = {}
+    for row, image in images.items():
+        prediction = depth_model.predict(image, K=sample.K, key=f"{sample.name}/{row}")
+        scored[row] = score_prediction(prediction, sample, align=align, normal_baseline=baseline)
+    return scored, ({} if layers is None else stage_metrics(layers, sample))
+
+
+def score_prediction(
+    prediction: DepthPrediction, sample: Sample, *, align: str = "scale_shift", normal_baseline: int = 1
+) -> tuple[dict[str, float], float, float]:
+    """(metrics, scale, shift) of one prediction against the sample's ground truth inside its mask."""
+    depth = prediction.depth
+    if depth.shape != sample.depth.shape:
+        raise ValueError(f"depth model returned {depth.shape} for a {sample.depth.shape} image")
+    scale, shift = 1.0, 0.0
+    fit = ALIGNMENTS[align]
+    if not prediction.metric and fit is not None:
+        mode, robust = fit
+        depth, scale, shift = geometry.align_depth(depth, sample.depth, sample.depth > 0, mode=mode, robust=robust)
+    values = metrics.depth_metrics(depth, sample.depth, sample.mask)
+    if sample.normals is not None:
+        normals = metrics.normal_metrics_from_depth(
+            depth, sample.K, sample.normals, sample.mask, baseline=normal_baseline
+        )
+    else:
+        normals = dict.fromkeys(metrics.NORMAL_KEYS, float("nan"))
+    values.update({f"normal_{k}": v for k, v in normals.items()})
+    return values, scale, shift
+
+
+def stage_metrics(layers: Any, sample: Sample) -> dict[str, dict[str, float]]:
+    """Each GHOST stage against the ground truth the sample has.
+
+    transdino: ``miou`` and ``iou`` of layers.mask vs the gt mask; dafnet: ``normal_metrics`` of
+    layers.normal inside the gt mask; transdecomp: ``l1`` = mean over the gt mask and the three
+    channels of |alpha F + (1 - alpha) B - I| with the true background B (frames that have one).
+    """
+    segmentation = {"miou": metrics.miou(layers.mask, sample.mask), "iou": metrics.mask_iou(layers.mask, sample.mask)}
+    out = {"transdino": segmentation}
+    if sample.normals is not None:
+        out["dafnet"] = metrics.normal_metrics(layers.normal, sample.normals, sample.mask)
+    if sample.background is not None:
+        alpha = layers.alpha[..., None]
+        recon = alpha * layers.foreground[..., None] + (1 - alpha) * sample.background
+        error = np.abs(recon - sample.rgb)[sample.mask]
+        out["transdecomp"] = {"l1": float(error.mean()) if error.size else float("nan")}
+    return out
+
+
+def mean_metrics(values: list[dict[str, float]]) -> dict[str, float]:
+    """Key-wise mean over frames, ignoring NaN; NaN where no frame has a value."""
+    keys = list(dict.fromkeys(k for v in values for k in v))
+    means = {}
+    for key in keys:
+        column = np.array([v.get(key, np.nan) for v in values], dtype=np.float64)
+        finite = column[~np.isnan(column)]
+        means[key] = float(finite.mean()) if finite.size else float("nan")
+    return means
+
+
+# --- writing ----------------------------------------------------------------------------------
+
+
+def _clean(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _clean(v) for k, v in value.items()}
+    if isinstance(value, float) and not math.isfinite(value):
+        return None  # JSON has no NaN
+    return value
+
+
+def write_json(path: Path, value: Any) -> None:
+    path.write_text(json.dumps(_clean(value), indent=2) + "\n")
+
+
+def write_csv(path: Path, lines: list[dict[str, Any]], columns: Sequence[str]) -> None:
+    with path.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(columns), extrasaction="ignore")
+        writer.writeheader()
+        for line in lines:
+            writer.writerow({k: ("" if isinstance(v, float) and math.isnan(v) else v) for k, v in line.items()})
+
+
+def markdown_table(summary: dict[str, dict[str, float]], model: str, notes: Sequence[str] = ()) -> str:
+    """The summary as a Markdown table with Table 2's fourteen columns (depth in m, normals in degrees)."""
+
+    def cell(row: dict[str, float], key: str) -> str:
+        value = row.get(key, float("nan"))
+        return "–" if math.isnan(value) else f"{value:.3f}" if key in metrics.DEPTH_KEYS else f"{value:.2f}"
+
+    lines = [
+        f"# Depth model: {model}",
+        "",
+        "| Method | " + " | ".join(TABLE_HEADER) + " |",
+        "|---|" + "---:|" * len(TABLE_HEADER),
+    ]
+    for name, row in summary.items():
+        label = LABELS.get(name, name).format(model=model)
+        lines.append(f"| {label} | " + " | ".join(cell(row, k) for k in METRIC_COLUMNS) + " |")
+    lines += ["", "Depth metrics inside the ground-truth mask (RMSE, MAE in metres); normal metrics in degrees and %."]
+    lines += [f"- {note}" for note in notes]
+    return "\n".join(lines) + "\n"
+
+
+# --- command line -----------------------------------------------------------------------------
+
+
+def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of ``ghost eval``."""
+    parser.add_argument("--data", type=Path, required=True, help="dataset folder (ClearGrasp, synth-v1, ...)")
+    parser.add_argument("--depth", default="mono-lite", help="depth model spec, e.g. mono-lite or file:DIR")
+    parser.add_argument("--depth-weights", type=Path, help="weights for the depth model, when it takes any")
+    parser.add_argument("--weights", type=Path, help="GHOST weights directory (default: the embedded GHOST-lite)")
+    parser.add_argument("--ablate", action="store_true", help="also score the paper's Table 5 configurations")
+    parser.add_argument("--align", choices=tuple(ALIGNMENTS), default="scale_shift",
+                        help="fit of relative depth to the ground truth (metric models are never aligned)")  # fmt: skip
+    parser.add_argument("--limit", type=int, help="score only the first N frames")
+    parser.add_argument("--out", type=Path, required=True, help="output folder for summary.* and frames.csv")
+
+
+def run_eval_command(args: argparse.Namespace) -> int:
+    """Run ``ghost eval`` from parsed arguments; print the table; 0 on success, 2 on a setup error."""
+    from ghost.downstream import get_depth_model
+
+    try:
+        options = {"weights": args.depth_weights} if getattr(args, "depth_weights", None) else {}
+        depth_model = get_depth_model(args.depth, **options)
+        from ghost.pipeline import GhostPipeline
+
+        weights = args.weights
+        if weights is None:
+            from ghost.checkpoint import default_weights_dir
+
+            weights = default_weights_dir()
+        pipeline = GhostPipeline.from_pretrained(weights)
+        summary = evaluate(
+            args.data, depth_model, pipeline, args.out,
+            ablate=args.ablate, limit=args.limit, align=getattr(args, "align", "scale_shift"),
+        )  # fmt: skip
+    except (FileNotFoundError, ValueError) as error:
+        print(f"ghost eval: {error}", file=sys.stderr)
+        return 2
+    print((Path(args.out) / "summary.md").read_text())
+    return 0 if summary else 1

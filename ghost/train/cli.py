@@ -1,0 +1,164 @@
+"""`ghost train STAGE` and `ghost train assemble`: the command lines that made the shipped weights.
+
+Every run writes ``OUT/metrics.csv`` (validation after each epoch), ``OUT/checkpoint/`` (every
+``--checkpoint-every`` steps; ``--resume`` continues from it), ``OUT/train.log`` and the stage's
+final weights (``OUT/<stage>.safetensors`` + ``OUT/<stage>.json``, or the mono-lite directory).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+DEFAULT_CACHE = Path(".cache") / "ghost-train"
+STAGES = ("transdino", "transdecomp", "dafnet", "geosemtransnet", "mono")
+
+
+def _size(text: str) -> tuple[int, int]:
+    """'WxH' -> (H, W)."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT such as 256x192, got {text!r}") from error
+    if w % 32 or h % 32:
+        raise argparse.ArgumentTypeError(f"width and height must be multiples of 32, got {text!r}")
+    return h, w
+
+
+def add_train_arguments(subparsers: argparse._SubParsersAction) -> None:
+    train = subparsers.add_parser("train", help="train one GHOST stage or mono-lite; assemble the weights")
+    stages = train.add_subparsers(dest="stage", required=True)
+    for stage in STAGES:
+        p = stages.add_parser(stage, help=f"train {stage}")
+        p.add_argument("--data", type=Path, action="append", required=True,
+                       help="training split (repeatable: e.g. synth-v1/train and synth-v1/train-env)")
+        p.add_argument("--val", type=Path, help="validation split (default: DATA/../val)")
+        p.add_argument("--out", type=Path, required=True)
+        p.add_argument("--size", choices=("lite", "full"), default="lite")
+        p.add_argument("--resolution", type=_size, default=(256, 256), metavar="WxH",
+                       help="training input size (paper: 256x256)")
+        p.add_argument("--epochs", type=int, default=10)
+        p.add_argument("--batch-size", type=int, default=8)
+        p.add_argument("--lr", type=float, default=1e-3)
+        p.add_argument("--lr-min", type=float, default=1e-4)
+        p.add_argument("--seed", type=int, default=0)
+        p.add_argument("--checkpoint-every", type=int, default=200)
+        p.add_argument("--max-steps", type=int, help="stop after this many steps (the schedule still spans --epochs)")
+        p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint")
+        p.add_argument("--no-bf16", dest="bf16", action="store_false", help="train in fp32 (default: bf16 autocast)")
+        p.add_argument("--threads", type=int, help="torch threads (default: torch's choice)")
+        p.add_argument("--cache", type=Path, default=DEFAULT_CACHE, help="decoded-dataset cache folder")
+        p.add_argument("--val-limit", type=int, help="validate on the first N frames only")
+        p.add_argument("--rerun", type=Path, help="also log the validation curves to this .rrd recording")
+        if stage != "mono":
+            p.add_argument("--backbone", type=Path,
+                           help="a trained transdino run folder: its frozen backbone (and, for --inputs predicted, its masks)")
+            p.add_argument("--inputs", choices=("gt", "predicted"), default="gt",
+                           help="train on ground-truth inputs (default) or on the predictions of --weights' earlier stages")
+            p.add_argument("--transdecomp-run", type=Path, help="a trained transdecomp run folder (alpha and F inputs)")
+            p.add_argument("--dafnet-run", type=Path, help="a trained dafnet run folder (normals, for --inputs predicted)")
+            p.add_argument("--init", type=Path, help="start from this run folder's weights (fine-tuning)")
+        if stage == "geosemtransnet":
+            p.add_argument("--opaque-weight", type=float, default=0.0,
+                           help="weight of the extra L1 term towards opaque-rgb-imgs (0 = the paper's objective)")
+        p.set_defaults(handler=cmd_train)
+    asm = stages.add_parser("assemble", help="build a GHOST weights directory from per-stage run folders")
+    for stage in STAGES[:4]:
+        asm.add_argument(f"--{stage}", type=Path, required=True, help=f"the {stage} run folder")
+    asm.add_argument("--out", type=Path, required=True)
+    asm.add_argument("--fp16", action="store_true", help="store the weights as float16")
+    asm.set_defaults(handler=cmd_assemble)
+
+
+def _load_caches(paths: list[Path], size: tuple[int, int], cache: Path):
+    from ghost.train.cache import build_cache, concat_caches
+
+    return concat_caches([build_cache(p, size, cache) for p in paths])
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    import torch
+
+    from ghost.train.loop import TrainConfig, train
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    args.out.mkdir(parents=True, exist_ok=True)
+    log_file = (args.out / "train.log").open("a")
+
+    def log(message: str) -> None:
+        line = f"[{time.strftime('%H:%M:%S')}] {message}"
+        print(line, flush=True)
+        log_file.write(line + "\n")
+        log_file.flush()
+
+    log("ghost train " + " ".join(sys.argv[3:] if sys.argv[1:3] == ["train", args.stage] else sys.argv[1:]))
+    val_path = args.val or args.data[0].parent / "val"
+    native = (192, 256)  # synth-v1's frames; augmentation crops from these
+    t0 = time.time()
+    train_cache = _load_caches(args.data, native, args.cache)
+    val_cache = _load_caches([val_path], native, args.cache)
+    log(f"data: {train_cache['rgb'].shape[0]} training frames, {val_cache['rgb'].shape[0]} validation frames "
+        f"({time.time() - t0:.1f} s to load)")
+    config = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, lr_min=args.lr_min,
+                         seed=args.seed, bf16=args.bf16, checkpoint_every=args.checkpoint_every, max_steps=args.max_steps)
+    torch.manual_seed(args.seed)
+    task = _make_task(args, train_cache, val_cache)
+    params = sum(p.numel() for m in task.trainable.values() for p in m.parameters())
+    log(f"stage {args.stage}: {params / 1e6:.3f} M trainable parameters, resolution {args.resolution[1]}x{args.resolution[0]}")
+    recorder = _rerun_recorder(args.rerun, args.stage) if args.rerun else None
+    summary = train(task, config, args.out, resume=args.resume, log=log, on_epoch_end=recorder)
+    provenance = {
+        "trained": True,
+        "stage": args.stage,
+        "data": [str(p) for p in args.data],
+        "val": str(val_path),
+        "steps": summary["step"],
+        "epochs": args.epochs,
+        "batch_size": args.batch_size,
+        "resolution": [args.resolution[0], args.resolution[1]],
+        "seed": args.seed,
+        "wall_time_s": round(summary["wall_time_s"], 1),
+        "lr": [args.lr, args.lr_min],
+        "bf16": args.bf16,
+    }
+    task.export(args.out, provenance)
+    log(f"done: {summary['step']} steps in {summary['wall_time_s']:.0f} s; weights in {args.out}")
+    return 0
+
+
+def _make_task(args, train_cache, val_cache):
+    if args.stage == "mono":
+        from ghost.train.mono_task import MonoTask
+
+        return MonoTask(train_cache, val_cache, args.resolution, val_limit=args.val_limit)
+    from ghost.train import stages
+
+    return stages.make_task(args, train_cache, val_cache)
+
+
+def _rerun_recorder(path: Path, stage: str):
+    import rerun as rr
+
+    rec = rr.RecordingStream(f"ghost-train-{stage}")
+    rec.save(str(path))
+
+    def on_epoch_end(step: int, row: dict) -> None:
+        rec.set_time("step", sequence=step)
+        for key, value in row.items():
+            if isinstance(value, (int, float)) and value is not None:
+                rec.log(f"{stage}/{key}", rr.Scalars(float(value)))
+
+    return on_epoch_end
+
+
+def cmd_assemble(args: argparse.Namespace) -> int:
+    from ghost.train.stages import assemble
+
+    root = assemble({s: getattr(args, s) for s in STAGES[:4]}, args.out, fp16=args.fp16)
+    print(f"wrote {root}")
+    print(json.dumps(json.loads((root / "manifest.json").read_text())["provenance"], indent=2))
+    return 0

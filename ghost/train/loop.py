@@ -1,0 +1,213 @@
+"""The generic training loop shared by every stage: cosine LR, AdamW, bf16 autocast, CSV, checkpoints, resume.
+
+Reproducibility without pickled RNG objects: the order of frames in epoch e is a permutation drawn
+from a generator seeded with (seed, e), and the augmentation of step s from one seeded with
+(seed, s). A run resumed at step s therefore sees exactly the batches the uninterrupted run would
+have seen; with the model, optimizer and torch RNG state restored, it continues bit-exactly.
+
+Checkpoints (``OUT/checkpoint/``): ``state.safetensors`` holds every tensor (``model.<module>.<key>``,
+``optim.<param index>.<key>``, ``rng.torch``), ``state.json`` every scalar (step, epoch, optimizer
+hyper-parameters, the running loss, the training config). Nothing is pickled.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import torch
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+CHECKPOINT_DIR = "checkpoint"
+METRICS_CSV = "metrics.csv"
+
+
+@dataclass
+class TrainConfig:
+    """The paper's optimisation by default: cosine decay from 1e-3 to 1e-4, batch 8."""
+
+    epochs: int = 10
+    batch_size: int = 8
+    lr: float = 1e-3
+    lr_min: float = 1e-4
+    weight_decay: float = 1e-4
+    seed: int = 0
+    bf16: bool = True
+    checkpoint_every: int = 200
+    max_steps: int | None = None  # stop early (e.g. tests); the schedule still spans all epochs
+    grad_clip: float | None = 1.0
+
+
+class Task(Protocol):
+    """What a stage gives the loop.
+
+    trainable: the modules the optimizer updates (name -> module); checkpointed.
+    frozen: modules used but not updated (e.g. the frozen backbone); not checkpointed.
+    num_items: frames (or images) in the training set.
+    loss(indices, generator) -> (loss, logs): one batch's loss; draws augmentation from ``generator``.
+    validate() -> metrics: run on the validation data in eval mode.
+    """
+
+    trainable: dict[str, nn.Module]
+    num_items: int
+
+    def loss(self, indices: torch.Tensor, generator: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]: ...
+
+    def validate(self) -> dict[str, float]: ...
+
+
+def cosine_lr(step: int, total: int, lr: float, lr_min: float) -> float:
+    progress = min(step / max(total, 1), 1.0)
+    return lr_min + 0.5 * (lr - lr_min) * (1 + math.cos(math.pi * progress))
+
+
+def _generator(*seed: int) -> torch.Generator:
+    g = torch.Generator()
+    value = 0
+    for s in seed:
+        value = (value * 1_000_003 + int(s) + 1) % (2**63 - 1)
+    g.manual_seed(value)
+    return g
+
+
+def epoch_order(seed: int, epoch: int, n: int) -> torch.Tensor:
+    return torch.randperm(n, generator=_generator(seed, epoch, 7))
+
+
+def _parameters(task: Task) -> list[nn.Parameter]:
+    return [p for name in sorted(task.trainable) for p in task.trainable[name].parameters() if p.requires_grad]
+
+
+def save_checkpoint(folder: Path, task: Task, optimizer: torch.optim.Optimizer, scalars: dict[str, Any]) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    tensors: dict[str, torch.Tensor] = {}
+    for name, module in task.trainable.items():
+        for key, value in module.state_dict().items():
+            tensors[f"model.{name}.{key}"] = value.detach().contiguous().clone()
+    state = optimizer.state_dict()
+    for index, entry in state["state"].items():
+        for key, value in entry.items():
+            tensors[f"optim.{index}.{key}"] = torch.as_tensor(value).detach().contiguous().clone()
+    tensors["rng.torch"] = torch.get_rng_state()
+    groups = [{k: v for k, v in g.items()} for g in state["param_groups"]]
+    tmp = folder / "state.safetensors.tmp"
+    save_file(tensors, str(tmp))
+    tmp.replace(folder / "state.safetensors")
+    (folder / "state.json.tmp").write_text(json.dumps({**scalars, "param_groups": groups}, indent=2))
+    (folder / "state.json.tmp").replace(folder / "state.json")
+
+
+def load_checkpoint(folder: Path, task: Task, optimizer: torch.optim.Optimizer) -> dict[str, Any]:
+    tensors = load_file(str(folder / "state.safetensors"))
+    scalars = json.loads((folder / "state.json").read_text())
+    for name, module in task.trainable.items():
+        prefix = f"model.{name}."
+        module.load_state_dict({k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}, strict=True)
+    optim_state: dict[int, dict[str, torch.Tensor]] = {}
+    for key, value in tensors.items():
+        if key.startswith("optim."):
+            _, index, name = key.split(".", 2)
+            optim_state.setdefault(int(index), {})[name] = value
+    optimizer.load_state_dict({"state": optim_state, "param_groups": scalars.pop("param_groups")})
+    torch.set_rng_state(tensors["rng.torch"])
+    return scalars
+
+
+def train(
+    task: Task,
+    config: TrainConfig,
+    out: str | Path,
+    *,
+    resume: bool = False,
+    log: Callable[[str], None] = print,
+    on_epoch_end: Callable[[int, dict[str, float]], None] | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Train ``task`` and write ``OUT/metrics.csv`` and ``OUT/checkpoint/``; returns a summary."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(config.seed)
+    params = _parameters(task)
+    optimizer = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
+    steps_per_epoch = task.num_items // config.batch_size
+    total = steps_per_epoch * config.epochs
+    step, wall_before, running = 0, 0.0, None
+    ckpt = out / CHECKPOINT_DIR
+    if resume and (ckpt / "state.json").is_file():
+        scalars = load_checkpoint(ckpt, task, optimizer)
+        step, wall_before, running = scalars["step"], scalars["wall_time_s"], scalars.get("running_loss")
+        log(f"resumed from {ckpt} at step {step}/{total}")
+    elif resume:
+        log(f"nothing to resume in {ckpt}; starting from scratch")
+    csv_path = out / METRICS_CSV
+    start = time.time()
+    stop = total if config.max_steps is None else min(total, config.max_steps)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=stop, initial=step, dynamic_ncols=True, mininterval=1.0 if sys.stderr.isatty() else 30.0)
+
+    def scalars_now() -> dict[str, Any]:
+        return {
+            "step": step,
+            "epoch": step // max(steps_per_epoch, 1),
+            "wall_time_s": wall_before + time.time() - start,
+            "running_loss": running,
+            "config": dataclasses.asdict(config),
+        }
+
+    for module in task.trainable.values():
+        module.train()
+    while step < stop:
+        epoch, within = divmod(step, steps_per_epoch)
+        order = epoch_order(config.seed, epoch, task.num_items)
+        indices = order[within * config.batch_size : (within + 1) * config.batch_size]
+        lr = cosine_lr(step, total, config.lr, config.lr_min)
+        for group in optimizer.param_groups:
+            group["lr"] = lr
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=config.bf16):
+            loss, logs = task.loss(indices, _generator(config.seed, step, 11))
+        optimizer.zero_grad(set_to_none=True)
+        loss.float().backward()
+        if config.grad_clip:
+            nn.utils.clip_grad_norm_(params, config.grad_clip)
+        optimizer.step()
+        step += 1
+        value = float(loss.detach())
+        running = value if running is None or not math.isfinite(running) else 0.98 * running + 0.02 * value
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{running:.4f}", lr=f"{lr:.2e}", refresh=False)
+        if step % config.checkpoint_every == 0 or step == stop:
+            save_checkpoint(ckpt, task, optimizer, scalars_now())
+        if step % steps_per_epoch == 0 or step == stop:
+            for module in task.trainable.values():
+                module.eval()
+            with torch.inference_mode():
+                metrics = task.validate()
+            for module in task.trainable.values():
+                module.train()
+            row = {"epoch": step / steps_per_epoch, "step": step, "lr": lr, "train_loss": running,
+                   "wall_time_s": round(wall_before + time.time() - start, 1), **logs, **metrics}
+            new = not csv_path.is_file()
+            with csv_path.open("a", newline="") as f:
+                writer = csv.DictWriter(f, fieldnames=list(row))
+                if new:
+                    writer.writeheader()
+                writer.writerow(row)
+            log(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()))
+            if on_epoch_end is not None:
+                on_epoch_end(step, row)
+    if bar is not None:
+        bar.close()
+    return scalars_now()

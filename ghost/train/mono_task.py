@@ -1,0 +1,86 @@
+"""The mono stage: mono-lite trained on opaque worlds only (painted twins and glass-free backgrounds).
+
+Loss on the log of the canonical-camera depth (see ``ghost.downstream.mono``), over valid pixels:
+an L1 term that pins the absolute scale, a scale-invariant term (the standard deviation of the log
+error, Eigen et al.'s SILog with lambda = 1) for the shape, and MiDaS's multi-scale gradient matching
+of the log error, which sharpens depth edges such as an object's silhouette against the table.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ghost.downstream.mono import MonoLite, MonoLiteConfig, focal_scale
+from ghost.train.augment import augment_batch, resize_batch
+from ghost.train.cache import decode
+
+
+def gradient_matching(error: torch.Tensor, valid: torch.Tensor, scales: int = 4) -> torch.Tensor:
+    total = error.new_zeros(())
+    for s in range(scales):
+        step = 2**s
+        e, v = error[..., ::step, ::step], valid[..., ::step, ::step]
+        gx = (e[..., :, 1:] - e[..., :, :-1]).abs() * (v[..., :, 1:] * v[..., :, :-1])
+        gy = (e[..., 1:, :] - e[..., :-1, :]).abs() * (v[..., 1:, :] * v[..., :-1, :])
+        total = total + (gx.sum() + gy.sum()) / v.sum().clamp(min=1)
+    return total / scales
+
+
+def mono_loss(log_pred: torch.Tensor, depth: torch.Tensor, scale: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+    """``depth`` metric (0 = invalid); ``scale`` (B,) metric / canonical."""
+    valid = (depth > 1e-3).float()
+    target = torch.log(depth.clamp(min=1e-3) / scale.view(-1, 1, 1, 1))
+    error = (log_pred.float() - target) * valid
+    n = valid.sum().clamp(min=1)
+    l1 = error.abs().sum() / n
+    mean = error.sum() / n
+    si = torch.sqrt(((error - mean) ** 2 * valid).sum() / n + 1e-8)
+    grad = gradient_matching(error, valid)
+    return l1 + si + grad, {"l1": float(l1.detach()), "si": float(si.detach()), "grad": float(grad.detach())}
+
+
+class MonoTask:
+    def __init__(self, train: dict[str, torch.Tensor], val: dict[str, torch.Tensor], size: tuple[int, int],
+                 config: MonoLiteConfig | None = None, *, min_crop: float = 0.6, val_limit: int | None = None) -> None:
+        self.config = config or MonoLiteConfig(input_width=size[1])
+        self.model = MonoLite(self.config)
+        self.trainable = {"mono": self.model}
+        self.size = size
+        self.min_crop = min_crop
+        # One image list: every painted twin with its depth, every background with its depth.
+        self.images = torch.cat([train["opaque_rgb"], train["background"]])
+        self.depths = torch.cat([train["depth"], train["background_depth"]])
+        self.K = torch.cat([train["K"], train["K"]])
+        self.num_items = self.images.shape[0]
+        n = val["rgb"].shape[0] if val_limit is None else min(val_limit, val["rgb"].shape[0])
+        self.val = resize_batch({k: decode(k, v[:n]) for k, v in val.items() if k in ("rgb", "opaque_rgb", "depth", "mask", "K")}, size)
+
+    def loss(self, indices, generator):
+        batch = {"opaque_rgb": decode("opaque_rgb", self.images[indices]), "depth": decode("depth", self.depths[indices]),
+                 "K": self.K[indices]}
+        batch = augment_batch(batch, self.size, generator, min_crop=self.min_crop)
+        scale = focal_scale(batch["K"], self.size[1], self.config.canonical_fx)
+        return mono_loss(self.model(batch["opaque_rgb"]), batch["depth"], scale)
+
+    def predict(self, rgb: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+        scale = focal_scale(K, rgb.shape[-1], self.config.canonical_fx)
+        return self.model(rgb).float().exp() * scale.view(-1, 1, 1, 1)
+
+    def validate(self) -> dict[str, float]:
+        out = {}
+        gt, mask = self.val["depth"], self.val["mask"] > 0.5
+        valid = gt > 1e-3
+        for name in ("opaque_rgb", "rgb"):
+            preds = torch.cat([self.predict(self.val[name][i : i + 16], self.val["K"][i : i + 16]) for i in range(0, gt.shape[0], 16)])
+            err = preds - gt
+            inside = mask & valid
+            out[f"{name}_rmse_mask"] = float(torch.sqrt((err[inside] ** 2).mean()))
+            out[f"{name}_absrel_all"] = float((err[valid].abs() / gt[valid]).mean())
+        out["gap"] = 1 - out["opaque_rgb_rmse_mask"] / out["rgb_rmse_mask"]
+        return out
+
+    def export(self, out, provenance: dict) -> None:
+        from ghost.downstream.mono import save_mono
+
+        params = sum(p.numel() for p in self.model.parameters())
+        save_mono(out / "mono-lite", self.model, {**provenance, "parameters": params, "loss": "L1 + SI + gradient matching on log canonical depth"})

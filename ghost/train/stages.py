@@ -1,0 +1,336 @@
+"""One training task per GHOST stage (batch -> loss, validation metrics, export), and ``assemble``.
+
+Inputs follow the paper's stage-wise training: each stage sees ground truth where synth-v1 has it
+(TransDecomp and DAF-Net the true mask, GeoSemTransNet the true mask and normals) and the frozen
+outputs of the stages trained before it where it has none (alpha and F from TransDecomp; the lite
+backbone from the TransDINO run). ``--inputs predicted`` instead feeds a stage its predecessors'
+predictions (TransDINO's mask, DAF-Net's normals), for fine-tuning on what the cascade really gives.
+
+A run folder holds ``<stage>.safetensors`` + ``<stage>.json`` (config and provenance); the TransDINO run
+also ``backbone.safetensors`` + ``backbone.json``. ``assemble`` turns four run folders into a GHOST
+weights directory with :func:`ghost.checkpoint.save_stages`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from ghost import losses
+from ghost.backbones import LiteBackbone
+from ghost.checkpoint import LITE_BACKBONE_DIM, load_module, save_module, save_stages
+from ghost.models.registry import NETWORKS, build_network, preset_config
+from ghost.models.transdecomp import reconstruct
+from ghost.train.augment import augment_batch, resize_batch
+from ghost.train.cache import decode
+
+FIELDS = ("rgb", "mask", "normals", "background", "opaque_rgb", "K")
+MASK_THRESHOLD = 0.5
+
+
+# ---------------------------------------------------------------------------------------------
+# Run folders
+
+
+def save_run_stage(out: Path, name: str, module: nn.Module, provenance: dict, config: Any | None = None) -> None:
+    save_module(module, out / f"{name}.safetensors")
+    info = {"provenance": provenance}
+    if config is not None:
+        info["config"] = dataclasses.asdict(config)
+    (out / f"{name}.json").write_text(json.dumps(info, indent=2) + "\n")
+
+
+def load_run_stage(run: Path, name: str) -> tuple[nn.Module, dict]:
+    info_path = run / f"{name}.json"
+    if not info_path.is_file():
+        raise FileNotFoundError(f"{run} has no trained {name} ({info_path} is missing); train it first")
+    info = json.loads(info_path.read_text())
+    if name == "backbone":
+        module = LiteBackbone(dim=info["config"]["dim"], widths=tuple(info["config"]["widths"]))
+    else:
+        module = build_network(name, info["config"])
+    load_module(module, run / f"{name}.safetensors")
+    return module.eval().requires_grad_(False), info
+
+
+@dataclasses.dataclass
+class BackboneSpec:
+    dim: int
+    widths: tuple[int, ...]
+
+
+# ---------------------------------------------------------------------------------------------
+# Tasks
+
+
+class StageTask:
+    """Shared plumbing: the cached frames, augmentation, frozen upstream modules, export."""
+
+    stage: str = ""
+
+    def __init__(self, train: dict[str, torch.Tensor], val: dict[str, torch.Tensor], size: tuple[int, int],
+                 *, upstream: dict[str, nn.Module], inputs: str = "gt", min_crop: float = 0.75,
+                 val_limit: int | None = None, net_size: str = "lite") -> None:
+        self.train_data = {k: v for k, v in train.items() if k in FIELDS}
+        n = val["rgb"].shape[0] if val_limit is None else min(val_limit, val["rgb"].shape[0])
+        self.val = resize_batch({k: decode(k, v[:n]) for k, v in val.items() if k in FIELDS}, size)
+        self.num_items = train["rgb"].shape[0]
+        self.size = size
+        self.min_crop = min_crop
+        self.inputs = inputs
+        self.upstream = upstream
+        self.net_size = net_size
+        self.trainable: dict[str, nn.Module] = {}
+
+    def batch(self, indices: torch.Tensor, generator: torch.Generator) -> dict[str, torch.Tensor]:
+        raw = {k: decode(k, v[indices]) for k, v in self.train_data.items()}
+        return augment_batch(raw, self.size, generator, min_crop=self.min_crop)
+
+    def val_batches(self, batch_size: int = 16):
+        n = self.val["rgb"].shape[0]
+        for i in range(0, n, batch_size):
+            yield {k: v[i : i + batch_size] for k, v in self.val.items()}
+
+    # Upstream inputs, computed without gradients by frozen modules.
+    @torch.no_grad()
+    def features(self, rgb: torch.Tensor):
+        return self.upstream["backbone"](rgb)
+
+    @torch.no_grad()
+    def mask_input(self, b: dict[str, torch.Tensor], feats) -> torch.Tensor:
+        if self.inputs == "predicted":
+            logits = self.upstream["transdino"](b["rgb"], feats)
+            return (torch.sigmoid(logits.float()) > MASK_THRESHOLD).float()
+        return b["mask"]
+
+    @torch.no_grad()
+    def decomposition(self, b: dict[str, torch.Tensor], mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        alpha, fg = self.upstream["transdecomp"](b["rgb"], mask)
+        return alpha.float(), fg.float()
+
+    def export(self, out: Path, provenance: dict) -> None:
+        for name, module in self.trainable.items():
+            save_run_stage(out, name, module, {**provenance, "parameters": sum(p.numel() for p in module.parameters())},
+                           getattr(module, "config", None) if name != "backbone" else
+                           BackboneSpec(module.dim, tuple(module.widths)))
+
+
+class TransDINOTask(StageTask):
+    """The lite backbone and TransDINO trained together (Dice + IoU, Eq. 4): the backbone learns the
+    semantics DINOv3 would bring, then stays frozen for the later stages."""
+
+    stage = "transdino"
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        backbone = self.upstream.get("backbone") or LiteBackbone(dim=LITE_BACKBONE_DIM)
+        self.backbone = backbone.train().requires_grad_(True)
+        self.net = build_network("transdino", preset_config("transdino", self.net_size, self.backbone.dim))
+        self.trainable = {"backbone": self.backbone, "transdino": self.net}
+
+    def loss(self, indices, generator):
+        b = self.batch(indices, generator)
+        logits = self.net(b["rgb"], self.backbone(b["rgb"]))
+        total, terms = losses.transdino_loss(logits, b["mask"])
+        return total, {k: float(v.detach()) for k, v in terms.items()}
+
+    def validate(self) -> dict[str, float]:
+        ious, fg = [], []
+        for b in self.val_batches():
+            pred = torch.sigmoid(self.net(b["rgb"], self.backbone(b["rgb"])).float()) > MASK_THRESHOLD
+            gt = b["mask"] > 0.5
+            for p, g in zip(pred, gt):
+                inter, union = (p & g).sum().item(), (p | g).sum().item()
+                inter_b, union_b = (~p & ~g).sum().item(), (~p | ~g).sum().item()
+                parts = [x for x in ((inter / union) if union else None, (inter_b / union_b) if union_b else None) if x is not None]
+                ious.append(sum(parts) / len(parts))
+                fg.append(inter / union if union else 1.0)
+        return {"val_miou": sum(ious) / len(ious), "val_iou_object": sum(fg) / len(fg)}
+
+
+class TransDecompTask(StageTask):
+    """TransDecomp on the true mask with the exact background B (L_rec + L_tv, Eq. 8)."""
+
+    stage = "transdecomp"
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.net = build_network("transdecomp", preset_config("transdecomp", self.net_size, LITE_BACKBONE_DIM))
+        self.trainable = {"transdecomp": self.net}
+
+    def loss(self, indices, generator):
+        b = self.batch(indices, generator)
+        mask = self.mask_input(b, self.features(b["rgb"])) if self.inputs == "predicted" else b["mask"]
+        alpha, fg = self.net(b["rgb"], mask)
+        total, terms = losses.transdecomp_loss(alpha, fg, b["background"], b["rgb"], mask)
+        return total, {k: float(v.detach()) for k, v in terms.items()}
+
+    def validate(self) -> dict[str, float]:
+        rec, alpha_mean = [], []
+        for b in self.val_batches():
+            alpha, fg = self.net(b["rgb"], b["mask"])
+            rec.append(losses.masked_l1_reconstruction(reconstruct(alpha, fg, b["background"]), b["rgb"], b["mask"]) * len(alpha))
+            alpha_mean.append(((alpha * b["mask"]).flatten(1).sum(1) / b["mask"].flatten(1).sum(1).clamp(min=1)).sum())
+        n = self.val["rgb"].shape[0]
+        return {"val_rec_l1": float(sum(rec) / n), "val_alpha_mean": float(sum(alpha_mean) / n)}
+
+
+def angular_error_deg(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor) -> tuple[float, float]:
+    """(oriented, unoriented) mean angle in degrees over the mask's pixels with valid ground truth."""
+    valid = (mask[:, 0] > 0.5) & (gt.norm(dim=1) > 0.5)
+    cos = (F.normalize(pred.float(), dim=1) * F.normalize(gt, dim=1)).sum(1)[valid].clamp(-1, 1)
+    if cos.numel() == 0:
+        return float("nan"), float("nan")
+    return float(torch.rad2deg(torch.acos(cos)).mean()), float(torch.rad2deg(torch.acos(cos.abs())).mean())
+
+
+class DAFNetTask(StageTask):
+    """DAF-Net on the true mask and TransDecomp's alpha and F (vMF NLL + edge-aware smoothness, Eq. 12)."""
+
+    stage = "dafnet"
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.net = build_network("dafnet", preset_config("dafnet", self.net_size, self.upstream["backbone"].dim))
+        self.trainable = {"dafnet": self.net}
+
+    def _forward(self, b):
+        feats = self.features(b["rgb"])
+        mask = self.mask_input(b, feats)
+        alpha, fg = self.decomposition(b, mask)
+        normal, kappa = self.net(b["rgb"], mask, alpha, fg, feats)
+        return normal, kappa, alpha, mask
+
+    def loss(self, indices, generator):
+        b = self.batch(indices, generator)
+        normal, kappa, alpha, mask = self._forward(b)
+        supervised = b["mask"] * (b["normals"].norm(dim=1, keepdim=True) > 0.5).float()
+        total, terms = losses.dafnet_loss(normal, kappa, b["normals"], alpha, supervised)
+        return total, {k: float(v.detach()) for k, v in terms.items()}
+
+    def validate(self) -> dict[str, float]:
+        errs, errs_u, weights = [], [], []
+        for b in self.val_batches():
+            if self.inputs == "predicted":
+                normal, _, _, _ = self._forward(b)
+            else:
+                feats = self.features(b["rgb"])
+                alpha, fg = self.decomposition(b, b["mask"])
+                normal, _ = self.net(b["rgb"], b["mask"], alpha, fg, feats)
+            oriented, unoriented = angular_error_deg(normal, b["normals"], b["mask"])
+            errs.append(oriented)
+            errs_u.append(unoriented)
+            weights.append(float((b["mask"] > 0.5).sum()))
+        total = sum(weights)
+        return {"val_angle_deg": sum(e * w for e, w in zip(errs, weights)) / total,
+                "val_angle_unoriented_deg": sum(e * w for e, w in zip(errs_u, weights)) / total}
+
+
+class GeoSemTransNetTask(StageTask):
+    """GeoSemTransNet on the true mask and normals and TransDecomp's alpha and F (Eq. 18), optionally
+    with an extra L1 term towards the painted twin (``opaque_weight``, not in the paper)."""
+
+    stage = "geosemtransnet"
+
+    def __init__(self, *args, opaque_weight: float = 0.0, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.net = build_network("geosemtransnet", preset_config("geosemtransnet", self.net_size, self.upstream["backbone"].dim))
+        self.trainable = {"geosemtransnet": self.net}
+        self.weights = losses.GeoSemTransNetLossWeights(opaque=opaque_weight)
+
+    @torch.no_grad()
+    def _normals(self, b, mask, alpha, fg, feats) -> torch.Tensor:
+        if self.inputs == "predicted":
+            normal, _ = self.upstream["dafnet"](b["rgb"], mask, alpha, fg, feats)
+            return normal.float() * mask
+        return b["normals"] * mask
+
+    def _forward(self, b):
+        feats = self.features(b["rgb"])
+        mask = self.mask_input(b, feats)
+        alpha, fg = self.decomposition(b, mask)
+        normal = self._normals(b, mask, alpha, fg, feats)
+        return self.net(b["rgb"], fg, alpha, normal, mask, feats), normal, mask, alpha, fg
+
+    def loss(self, indices, generator):
+        b = self.batch(indices, generator)
+        gen, normal, mask, alpha, fg = self._forward(b)
+        total, terms = losses.geosemtransnet_loss(gen, image=b["rgb"], normal=normal, mask=mask, alpha=alpha,
+                                                  foreground=fg, opaque_rgb=b["opaque_rgb"], weights=self.weights)
+        return total, {k: float(v.detach()) for k, v in terms.items()}
+
+    def validate(self) -> dict[str, float]:
+        l1, paper, n = 0.0, 0.0, 0
+        paper_weights = dataclasses.replace(self.weights, opaque=0.0)
+        for b in self.val_batches():
+            gen, normal, mask, alpha, fg = self._forward(b)
+            k = len(gen)
+            l1 += float(losses.opaque_supervision_loss(gen, b["opaque_rgb"], b["mask"])) * k
+            total, _ = losses.geosemtransnet_loss(gen, image=b["rgb"], normal=normal, mask=mask, alpha=alpha,
+                                                  foreground=fg, weights=paper_weights)
+            paper += float(total) * k
+            n += k
+        return {"val_opaque_l1": l1 / n, "val_paper_loss": paper / n}
+
+
+TASKS = {"transdino": TransDINOTask, "transdecomp": TransDecompTask, "dafnet": DAFNetTask, "geosemtransnet": GeoSemTransNetTask}
+# What each stage needs from earlier runs, with ground-truth inputs and with predicted ones.
+NEEDS = {
+    "transdino": ((), ()),
+    "transdecomp": ((), ("backbone", "transdino")),
+    "dafnet": (("backbone", "transdecomp"), ("backbone", "transdino", "transdecomp")),
+    "geosemtransnet": (("backbone", "transdecomp"), ("backbone", "transdino", "transdecomp", "dafnet")),
+}
+
+
+def make_task(args, train_cache, val_cache) -> StageTask:
+    runs = {"backbone": args.backbone, "transdino": args.backbone,
+            "transdecomp": args.transdecomp_run, "dafnet": args.dafnet_run}
+    need = NEEDS[args.stage][1 if args.inputs == "predicted" else 0]
+    upstream = {}
+    for name in need:
+        run = runs[name]
+        if run is None:
+            flag = "--backbone" if name in ("backbone", "transdino") else f"--{name}-run"
+            raise SystemExit(f"ghost train {args.stage} needs a trained {name}: pass {flag} RUN_FOLDER")
+        upstream[name], _ = load_run_stage(run, name)
+    kwargs = dict(upstream=upstream, inputs=args.inputs, val_limit=args.val_limit, net_size=args.size)
+    if args.stage == "geosemtransnet":
+        kwargs["opaque_weight"] = args.opaque_weight
+    task = TASKS[args.stage](train_cache, val_cache, args.resolution, **kwargs)
+    if args.init is not None:
+        for name, module in task.trainable.items():
+            load_module(module, args.init / f"{name}.safetensors")
+    return task
+
+
+def assemble(runs: dict[str, Path], out: Path, *, fp16: bool = False, model_size: tuple[int, int] | None = None) -> Path:
+    """A GHOST weights directory from four run folders (the backbone from the TransDINO run)."""
+    backbone, binfo = load_run_stage(runs["transdino"], "backbone")
+    networks, provenance = {}, {"trained": True, "stages": {}}
+    for name in NETWORKS:
+        networks[name], info = load_run_stage(runs[name], name)
+        provenance["stages"][name] = info["provenance"]
+    first = provenance["stages"]["transdino"]
+    provenance.update(
+        data=first.get("data"),
+        steps=sum(p.get("steps", 0) for p in provenance["stages"].values()),
+        seed=first.get("seed"),
+        wall_time_s=round(sum(p.get("wall_time_s", 0.0) for p in provenance["stages"].values()), 1),
+        note="trained on synth-v1 by `ghost train`; see README.md",
+    )
+    if model_size is None:
+        model_size = tuple(first.get("resolution", (256, 256)))
+    root = save_stages(out, size="lite", backbone_spec={"kind": "lite", "dim": backbone.dim, "widths": list(backbone.widths)},
+                       backbone=backbone, networks=networks, provenance=provenance,
+                       dtype=torch.float16 if fp16 else None)
+    manifest = json.loads((root / "manifest.json").read_text())
+    manifest["model_size"] = [int(model_size[0]), int(model_size[1])]
+    (root / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
+    return root

@@ -1,0 +1,206 @@
+"""Engine: one run for one tab, GHOST layers -> both depth maps -> metrics, reusing what did not change.
+
+A run has three model calls: the GHOST pipeline, the depth model on the raw photo, and the depth model
+on the GHOST composite. Each is cached in the tab's ``TabState.cache`` under the inputs it depends on
+(the arrays by identity, the rest by value): flipping an ablation switch re-runs GHOST and the GHOST
+depth, but not the raw depth; uploading a ground-truth depth map re-runs neither, only the metrics.
+
+``compute`` is called on the model queue's thread only (``worker.ModelQueue``).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from ghost import geometry
+from ghost.data import Sample
+from ghost.downstream import DepthModel, DepthPrediction, get_depth_model
+from ghost.evaluate import score_prediction
+from ghost.layers import GhostLayers
+from ghost.pipeline import GhostPipeline
+
+from ghost_viz.state import DepthResult, RunOptions, RunResult
+
+log = logging.getLogger(__name__)
+
+Progress = Callable[[str, dict[str, float]], None]
+STAGE_LABELS = {
+    "backbone": "Backbone",
+    "transdino": "TransDINO",
+    "transdecomp": "TransDecomp",
+    "dafnet": "DAF-Net",
+    "geosemtransnet": "GeoSemTransNet",
+    "depth_raw": "Depth (raw)",
+    "depth_ghost": "Depth (GHOST)",
+    "metrics": "Metrics",
+}
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray) or isinstance(a, GhostLayers):
+        return a is b
+    return a == b
+
+
+def cached(cache: dict, stage: str, key: tuple, make: Callable[[], Any]) -> tuple[Any, bool]:
+    """(value, recomputed): ``cache[stage]`` when its key matches ``key`` element by element, else ``make()``."""
+    hit = cache.get(stage)
+    if hit is not None and len(hit[0]) == len(key) and all(_same(a, b) for a, b in zip(hit[0], key)):
+        return hit[1], False
+    value = make()
+    cache[stage] = (key, value)
+    return value, True
+
+
+def _k_key(K: np.ndarray | None) -> tuple | None:
+    return None if K is None else tuple(np.round(np.asarray(K, dtype=np.float64).ravel(), 6))
+
+
+class Engine:
+    """The models one server shares: a GhostPipeline and a DepthModel (not thread-safe: use the queue)."""
+
+    def __init__(self, pipeline: GhostPipeline, depth_model: DepthModel, *, depth_name: str = "") -> None:
+        self.pipeline = pipeline
+        self.depth_model = depth_model
+        self.depth_name = depth_name or getattr(depth_model, "name", "depth")
+        self.model_predicts_K: bool | None = None  # learnt from the first K-less call
+
+    @classmethod
+    def load(cls, weights: str | None, depth: str) -> Engine:
+        """Load the GHOST weights (None = the embedded default) and the depth model named ``depth``."""
+        pipeline = GhostPipeline.from_pretrained(weights)
+        return cls(pipeline, get_depth_model(depth), depth_name=depth)
+
+    def _predict(self, rgb: np.ndarray, K: np.ndarray | None, key: str) -> DepthPrediction:
+        prediction = self.depth_model.predict(rgb, K=K, key=key)
+        if prediction.depth.shape != rgb.shape[:2]:
+            raise ValueError(
+                f"depth model {self.depth_name!r} returned {prediction.depth.shape} for a {rgb.shape[:2]} image"
+            )
+        return prediction
+
+    def compute(
+        self,
+        sample: Sample,
+        options: RunOptions,
+        cache: dict,
+        *,
+        index: int,
+        progress: Progress | None = None,
+    ) -> RunResult:
+        """One run (see the module docstring); ``progress(stage label, timings so far)`` before each stage."""
+        notes: list[str] = []
+        timings: dict[str, float] = {}
+        recomputed: list[str] = []
+        tell = progress or (lambda label, done: None)
+        h, w = sample.size
+
+        # --- GHOST: which stages the switches replace by ground truth --------------------------
+        mask = sample.mask if options.gt_mask else None
+        if options.gt_mask and mask is None:
+            notes.append("no ground-truth mask: TransDINO ran")
+        normals = None
+        if options.gt_normals:
+            if sample.normals is not None:
+                normals = sample.normals
+            elif sample.depth is not None and sample.K is not None:
+                normals, _ = cached(cache, "gt_normals", (sample.depth, _k_key(sample.K)),
+                                    lambda: geometry.normals_from_depth(sample.depth, sample.K, baseline=max(1, round(min(h, w) / 256))))
+                notes.append("ground-truth normals taken from the ground-truth depth")
+            else:
+                notes.append("no ground-truth normals: DAF-Net ran")
+        skip = options.skip()
+        if normals is not None and "dafnet" in skip:
+            skip = tuple(s for s in skip if s != "dafnet")
+            notes.append("DAF-Net given ground truth, so 'drop DAF-Net' is ignored")
+
+        tell("GHOST pipeline", timings)
+        layers, fresh = cached(cache, "ghost", (sample.rgb, mask, normals, skip),
+                               lambda: self.pipeline(sample.rgb, mask=mask, normals=normals, skip=skip))
+        if fresh:
+            recomputed.append("ghost")
+            timings.update(layers.timings)
+        if not layers.trained:
+            notes.append("GHOST weights are untrained (random initialisation): its layers are meaningless")
+
+        # --- intrinsics and the raw depth ------------------------------------------------------
+        K_fov = geometry.intrinsics_from_fov(w, h, math.radians(options.fov_deg))
+        raw_key = f"{sample.name}/raw"
+        K, source, raw = None, "", None
+        if options.intrinsics in ("auto", "frame") and sample.K is not None:
+            K, source = np.asarray(sample.K, dtype=np.float64), "frame"
+        elif options.intrinsics == "frame":
+            notes.append("this frame has no intrinsics: asking the depth model, else the FOV slider")
+        if options.intrinsics == "fov":
+            K, source = K_fov, "fov"
+        tell(STAGE_LABELS["depth_raw"], timings)
+        start = time.perf_counter()
+        if K is None and (options.intrinsics == "model" or self.model_predicts_K is not False):
+            raw, fresh = cached(cache, "depth_raw", (sample.rgb, None), lambda: self._predict(sample.rgb, None, raw_key))
+            recomputed += ["depth_raw"] if fresh else []
+            self.model_predicts_K = raw.K is not None
+            if raw.K is not None:
+                K, source = np.asarray(raw.K, dtype=np.float64), "model"
+            else:
+                if options.intrinsics == "model":
+                    notes.append(f"{self.depth_name} does not predict intrinsics: using the FOV slider")
+                raw = None  # predicted without K; predict again with the K the clouds will use
+        if K is None:
+            K, source = K_fov, "fov"
+        if raw is None:
+            raw, fresh = cached(cache, "depth_raw", (sample.rgb, _k_key(K)), lambda: self._predict(sample.rgb, K, raw_key))
+            recomputed += ["depth_raw"] if fresh else []
+        if "depth_raw" in recomputed:
+            timings["depth_raw"] = time.perf_counter() - start
+
+        tell(STAGE_LABELS["depth_ghost"], timings)
+        start = time.perf_counter()
+        ghost, fresh = cached(cache, "depth_ghost", (layers, _k_key(K)),
+                              lambda: self._predict(layers.composite, K, f"{sample.name}/ghost"))
+        if fresh:
+            recomputed.append("depth_ghost")
+            timings["depth_ghost"] = time.perf_counter() - start
+
+        # --- alignment and metrics -------------------------------------------------------------
+        start = time.perf_counter()
+        depths = {"raw": self._shown(raw, sample.depth, notes), "ghost": self._shown(ghost, sample.depth, notes)}
+        metrics, mask_name = None, "ground truth" if sample.mask is not None else "GHOST"
+        if sample.depth is not None:
+            tell(STAGE_LABELS["metrics"], timings)
+            region = sample.mask if sample.mask is not None else layers.mask
+            truth = Sample(name=sample.name, rgb=sample.rgb, mask=region, depth=sample.depth, normals=sample.normals, K=K)
+            baseline = max(1, round(min(h, w) / 256))
+            metrics = {}
+            for row, shown in depths.items():
+                values, _, _ = score_prediction(DepthPrediction(depth=shown.depth, metric=True), truth, align="none",
+                                                normal_baseline=baseline)
+                metrics[row] = values
+            if sample.mask is None:
+                notes.append("no ground-truth mask: metrics inside GHOST's mask")
+            timings["metrics"] = time.perf_counter() - start
+        return RunResult(
+            index=index, sample=sample, layers=layers, K=K, K_source=source, depths=depths, metrics=metrics,
+            metrics_mask=mask_name, timings=timings, recomputed=tuple(recomputed), notes=tuple(dict.fromkeys(notes)),
+        )
+
+    @staticmethod
+    def _shown(prediction: DepthPrediction, gt: np.ndarray | None, notes: list[str]) -> DepthResult:
+        """Relative depth -> metres: fitted to the ground truth (the same fit as ``ghost eval``), else median 1 m."""
+        depth = prediction.depth.astype(np.float32)
+        if prediction.metric:
+            return DepthResult(depth, prediction.confidence, True, K=prediction.K)
+        valid = np.isfinite(depth) & (depth > 0)
+        if gt is not None and np.count_nonzero(valid & (gt > 0)) >= 2:
+            aligned, scale, shift = geometry.align_depth(depth, gt, gt > 0, mode="scale_shift")
+            notes.append("relative depth aligned to the ground truth (scale and shift, all valid pixels)")
+            return DepthResult(aligned, prediction.confidence, False, scale, shift, prediction.K)
+        scale = 1.0 / float(np.median(depth[valid])) if valid.any() else 1.0
+        notes.append("relative depth without ground truth: shown with its median at 1 m")
+        return DepthResult(np.where(valid, depth * scale, 0.0).astype(np.float32), prediction.confidence, False, scale, 0.0,
+                           prediction.K)

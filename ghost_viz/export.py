@@ -1,0 +1,108 @@
+"""Downloads: the paper-style figure, each cloud as PLY/GLB, the layers as NPZ. All return bytes.
+
+Nothing here touches the disk under a name the user chose: point clouds go through a private
+temporary folder (open3d and trimesh write to paths) and the browser gets a fixed, safe file name.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import re
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ghost import geometry
+from ghost.visualize import caption, figure_strip, strip
+
+from ghost_viz.panels import depth_pictures
+from ghost_viz.state import CLOUD_TITLES, RunResult
+
+
+def safe_stem(name: str, fallback: str = "frame") -> str:
+    """A file-name stem from an upload or frame name: no directories, no odd characters, short."""
+    stem = re.sub(r"[^A-Za-z0-9._-]+", "_", name.replace("\\", "/").split("/")[-1]).strip("._")
+    stem = re.sub(r"\.(png|jpe?g|webp|exr)$", "", stem, flags=re.IGNORECASE)
+    return (stem or fallback)[:64]
+
+
+def encode_png(image: np.ndarray) -> bytes:
+    ok, buffer = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(image[..., :3]), cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    return buffer.tobytes()
+
+
+def _pad_to_width(image: np.ndarray, width: int) -> np.ndarray:
+    h, w = image.shape[:2]
+    if w >= width:
+        return image
+    out = np.full((h, width, 3), 255, np.uint8)
+    out[:, (width - w) // 2 : (width - w) // 2 + w] = image
+    return out
+
+
+def figure(result: RunResult, renders: dict[str, np.ndarray], *, height: int = 192) -> np.ndarray:
+    """The paper's Fig. 1 layout: the layer strip on top, then the depth maps and the cloud renders."""
+    rows = [figure_strip(result.layers, height=height)]
+    pictures, _ = depth_pictures(result)
+    depth_keys = [k for k in ("depth_raw", "depth_ghost", "depth_gt") if k in pictures]
+    titles = {"depth_raw": "Depth: raw", "depth_ghost": "Depth: GHOST", "depth_gt": "Depth: ground truth"}
+    second = [pictures[k] for k in depth_keys] + [renders[name][..., :3] for name in renders]
+    captions = [titles[k] for k in depth_keys] + [f"3D: {CLOUD_TITLES[name]}" for name in renders]
+    rows.append(strip(second, captions, height=round(height * 1.5)))
+    width = max(r.shape[1] for r in rows)
+    gap = np.full((8, width, 3), 255, np.uint8)
+    out = np.concatenate([_pad_to_width(rows[0], width), gap, _pad_to_width(rows[1], width)], axis=0)
+    if result.metrics:
+        raw, ghost = result.metrics["raw"], result.metrics["ghost"]
+        text = f"RMSE in mask: raw {raw['rmse']:.3f} m, GHOST {ghost['rmse']:.3f} m"
+        out = caption(out, text, band=32)
+    return out
+
+
+def full_cloud(result: RunResult, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """Every valid pixel of one cloud (no thinning): points (N, 3) and colours (N, 3) in [0, 1]."""
+    layers = result.layers
+    if name == "gt":
+        if result.gt_depth is None:
+            raise ValueError("this frame has no ground-truth depth")
+        depth, rgb = result.gt_depth, layers.rgb
+    else:
+        depth, rgb = result.depths[name].depth, (layers.rgb if name == "raw" else layers.composite)
+    points, colours = geometry.point_cloud(depth, result.K, rgb=rgb)
+    return points, colours
+
+
+def cloud_bytes(result: RunResult, name: str, fmt: str) -> bytes:
+    """One cloud as a .ply (OpenCV frame) or .glb (glTF's y-up frame) file."""
+    if fmt not in ("ply", "glb"):
+        raise ValueError(f"unknown point-cloud format {fmt!r}")
+    points, colours = full_cloud(result, name)
+    with tempfile.TemporaryDirectory(prefix="ghost-viz-") as folder:
+        path = geometry.save_point_cloud(Path(folder) / f"cloud.{fmt}", points, colours)
+        return path.read_bytes()
+
+
+def layers_npz(result: RunResult) -> bytes:
+    """Every layer, both depth maps (and the ground truth), K and the run's record, as one NPZ."""
+    arrays = dict(result.layers.arrays())
+    for row, shown in result.depths.items():
+        arrays[f"depth_{row}"] = shown.depth
+        if shown.confidence is not None:
+            arrays[f"depth_{row}_confidence"] = shown.confidence
+    if result.gt_depth is not None:
+        arrays["depth_gt"] = result.gt_depth
+    arrays["K"] = np.asarray(result.K)
+    info = {
+        "frame": result.sample.name, "K_source": result.K_source, "timings": result.timings,
+        "overrides": result.layers.overrides, "metrics": result.metrics, "notes": list(result.notes),
+        "trained": result.layers.trained,
+    }  # fmt: skip
+    arrays["info_json"] = np.array(json.dumps(info, default=float))
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **arrays)
+    return buffer.getvalue()

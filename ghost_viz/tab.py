@@ -1,0 +1,456 @@
+"""Tab: the controller of one browser tab, from an upload to clouds in its scene and a line in its recording.
+
+Every handler is wrapped by ``_guarded``: a bad upload, a model error or a lost connection becomes a
+notification in this tab and a log line, never an exception in viser's thread pool, and the tab keeps
+working. Model work goes through the app's one ``ModelQueue``; a tab has at most one run waiting, which
+reads the tab's latest input and switches when it starts, so dragging a slider queues one run, not fifty.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import math
+import threading
+import time
+from concurrent.futures import CancelledError
+from typing import TYPE_CHECKING, Any, Callable
+
+import numpy as np
+import viser
+from viser import _messages
+
+from ghost import geometry
+from ghost.data import Sample
+
+from ghost_viz import export
+from ghost_viz.engine import STAGE_LABELS
+from ghost_viz.inputs import (
+    MAX_UPLOAD_BYTES,
+    UploadError,
+    decode_depth,
+    decode_image,
+    decode_mask,
+    fit_for_models,
+    match_size,
+    parse_intrinsics,
+)
+from ghost_viz.panels import Panels, gui_pictures, make_panels, metrics_markdown
+from ghost_viz.rerun_log import TabRecording, recording_path
+from ghost_viz.scene import Cloud, build_clouds, draw_clouds, scene_centre
+from ghost_viz.state import CLOUD_TITLES, CLOUDS, RunOptions, RunResult, TabState
+from ghost_viz.worker import QueueFull
+
+if TYPE_CHECKING:
+    from ghost_viz.app import GhostVizApp
+
+log = logging.getLogger(__name__)
+
+RENDER_SIZE = (360, 480)  # (H, W) of each cloud render in the figure export
+EXPECTED_STAGES = ("backbone", "transdino", "transdecomp", "dafnet", "geosemtransnet", "depth_raw", "depth_ghost")
+
+
+def _seconds(timings: dict[str, float]) -> str:
+    return " · ".join(f"{STAGE_LABELS.get(k, k)} {v:.2f} s" for k, v in timings.items())
+
+
+class Tab:
+    """One browser tab: its GUI (``panels``), its state, its scene nodes and its rerun recording."""
+
+    def __init__(self, app: GhostVizApp, client: viser.ClientHandle) -> None:
+        self.app, self.client = app, client
+        self.state = TabState(client.client_id)
+        self.panels: Panels = make_panels(client.gui, frames=app.frame_names, view=self.state.view,
+                                          fov_deg=self.state.options.fov_deg)
+        self.recording = TabRecording(recording_path(app.session_dir, client.client_id), tab_id=client.client_id)
+        self.clouds: dict[str, Cloud] = {}
+        self.frames: dict[str, Any] = {}
+        self.last_timing: dict[str, float] = {}  # the latest upload-to-clouds latency, split by stage
+        self.shown = threading.Condition()  # notified after every run shown (tests and benchmarks wait on it)
+        self._queued = False
+        self._draw_lock = threading.Lock()
+        self._redraw_wanted = False
+        self._camera_set = False
+        client.scene.set_up_direction("-y")  # the OpenCV camera frame: y points down
+        self._wire()
+        self._watch_upload_sizes()
+
+    # --- plumbing ------------------------------------------------------------------------------
+
+    def _guarded(self, fn: Callable[..., None]) -> Callable[..., None]:
+        @functools.wraps(fn)
+        def wrapper(*args: Any) -> None:
+            if self.state.closed:
+                return
+            try:
+                fn(*args)
+            except UploadError as error:
+                log.info("tab %s: rejected upload: %s", self.state.tab_id, error)
+                self.notify("Upload rejected", str(error), color="red")
+            except QueueFull as error:
+                self.notify("Server busy", str(error), color="yellow")
+            except Exception as error:  # noqa: BLE001 - a tab must survive any failure of one action
+                log.exception("tab %s: %s failed", self.state.tab_id, fn.__name__)
+                self.notify("Something went wrong", f"{type(error).__name__}: {error}", color="red")
+
+        return wrapper
+
+    def notify(self, title: str, body: str, *, color: str | None = None, seconds: float | None = 10.0) -> None:
+        if self.state.closed:
+            return
+        try:
+            self.client.add_notification(title, body, color=color, auto_close_seconds=seconds)
+        except Exception:  # the tab closed while we were talking to it
+            log.debug("notification to a closed tab dropped", exc_info=True)
+
+    def _watch_upload_sizes(self) -> None:
+        """Refuse an upload by its declared size before its parts are buffered (viser has no limit).
+
+        This reaches into viser's upload bookkeeping; if a viser release renames it, uploads are still
+        capped after they arrive (``inputs.check_size``).
+        """
+        connection = getattr(self.client, "_websock_connection", None)
+        if connection is None:
+            return
+
+        def check(client_id: int, message: _messages.FileTransferStartUpload) -> None:
+            if message.size_bytes <= MAX_UPLOAD_BYTES:
+                return
+            uploads = getattr(self.client.gui, "_current_file_upload_states", None)
+            if isinstance(uploads, dict):
+                uploads.pop(message.transfer_uuid, None)
+            self.notify("Upload rejected", f"{export.safe_stem(message.filename)} is {message.size_bytes / 2**20:.0f} MB; "
+                        f"the limit is {MAX_UPLOAD_BYTES / 2**20:.0f} MB", color="red")
+
+        connection.register_handler(_messages.FileTransferStartUpload, check)
+
+    def _wire(self) -> None:
+        p, g = self.panels, self._guarded
+        p.input.photo.on_upload(g(self.on_photo))
+        p.input.mask.on_upload(g(self.on_mask))
+        p.input.depth.on_upload(g(self.on_depth))
+        p.input.intrinsics_file.on_upload(g(self.on_intrinsics))
+        if p.input.load_frame is not None:
+            p.input.load_frame.on_click(g(self.on_frame))
+        p.input.run.on_click(g(lambda _: self.request_run()))
+        for handle in (p.input.intrinsics, p.input.fov, p.debug.gt_mask, p.debug.gt_normals, p.debug.drop_transdecomp,
+                       p.debug.drop_dafnet):
+            handle.on_update(g(self.on_options))
+        for handle in (p.view.point_size, p.view.color_by, p.view.mask_only, p.view.min_confidence, p.view.spacing,
+                       p.view.frustums, *p.view.show.values()):
+            handle.on_update(g(self.on_view))
+        p.view.reset_view.on_click(g(lambda _: self.reset_camera()))
+        p.export.figure.on_click(g(self.on_export_figure))
+        for name, button in p.export.clouds.items():
+            button.on_click(g(functools.partial(self.on_export_cloud, name)))
+        p.export.layers.on_click(g(self.on_export_layers))
+        p.export.recording.on_click(g(self.on_export_recording))
+
+    # --- inputs --------------------------------------------------------------------------------
+
+    def on_photo(self, event: viser.GuiEvent) -> None:
+        t0 = time.perf_counter()
+        upload = self.panels.input.photo.value
+        rgb, notes = decode_image(upload.content, export.safe_stem(upload.name, "upload"))
+        decoded = time.perf_counter() - t0
+        sample, shrunk = fit_for_models(Sample(name=export.safe_stem(upload.name, "upload"), rgb=rgb))
+        self.state.set_input(sample, source="upload", notes=notes + shrunk, original_size=rgb.shape[:2])
+        self.request_run(t0=t0, extra={"decode": decoded})
+
+    def _with_current(self, what: str) -> tuple[Sample, tuple[int, int]]:
+        with self.state.lock:
+            if self.state.sample is None:
+                raise UploadError(f"upload a photo before its {what}")
+            return self.state.sample, self.state.original_size or self.state.sample.size
+
+    def _replace_input(self, **changes: object) -> None:
+        with self.state.lock:
+            self.state.sample = self.state.sample.replace(**changes)
+        self.request_run()
+
+    def on_mask(self, event: viser.GuiEvent) -> None:
+        upload = self.panels.input.mask.value
+        sample, original = self._with_current("mask")
+        mask = match_size(decode_mask(upload.content, export.safe_stem(upload.name, "mask")), sample.size, "mask", original)
+        self._replace_input(mask=mask)
+
+    def on_depth(self, event: viser.GuiEvent) -> None:
+        upload = self.panels.input.depth.value
+        sample, original = self._with_current("depth map")
+        depth = match_size(decode_depth(upload.content, export.safe_stem(upload.name, "depth")), sample.size, "depth map", original)
+        self._replace_input(depth=depth)
+
+    def on_intrinsics(self, event: viser.GuiEvent) -> None:
+        upload = self.panels.input.intrinsics_file.value
+        sample, original = self._with_current("intrinsics")
+        K, size = parse_intrinsics(upload.content, export.safe_stem(upload.name, "intrinsics"))
+        h, w = sample.size
+        base = size or original  # without a size in the file, K belongs to the photo as uploaded
+        if tuple(base) != (h, w):
+            K = geometry.scale_intrinsics(K, w / base[1], h / base[0])
+        self._replace_input(K=K)
+
+    def on_frame(self, event: viser.GuiEvent) -> None:
+        name = self.panels.input.frame.value
+        t0 = time.perf_counter()
+        sample = self.app.dataset.load(name) if hasattr(self.app.dataset, "load") else self.app.dataset[self.app.frame_names.index(name)]
+        decoded = time.perf_counter() - t0
+        original = sample.size
+        sample, shrunk = fit_for_models(sample)
+        self.state.set_input(sample, source="dataset", notes=shrunk, original_size=original)
+        self.request_run(t0=t0, extra={"read": decoded})
+
+    def on_options(self, event: viser.GuiEvent) -> None:
+        p = self.panels
+        options = RunOptions(
+            gt_mask=p.debug.gt_mask.value, gt_normals=p.debug.gt_normals.value,
+            drop_transdecomp=p.debug.drop_transdecomp.value, drop_dafnet=p.debug.drop_dafnet.value,
+            intrinsics=p.input.intrinsics.value, fov_deg=float(p.input.fov.value),
+        )  # fmt: skip
+        with self.state.lock:
+            changed = options != self.state.options
+            self.state.options = options
+        if changed and self.state.sample is not None:
+            self.request_run()
+
+    # --- running -------------------------------------------------------------------------------
+
+    def request_run(self, *, t0: float | None = None, extra: dict[str, float] | None = None) -> RunResult | None:
+        """Queue a run of the current input (unless one already waits) and show it when it is done."""
+        t0 = time.perf_counter() if t0 is None else t0
+        with self.state.lock:
+            if self.state.sample is None:
+                raise UploadError("nothing to run: upload a photo or pick a dataset frame")
+            if self._queued:
+                return None  # the waiting run will read this input when it starts
+            self._queued = True
+        note = self.client.add_notification("Queued", "Waiting for the model…", loading=True, with_close_button=False)
+        progress_bar = self.panels.input.progress
+        progress_bar.value = 0.0
+        started = [0.0]
+
+        def on_position(ahead: int) -> None:
+            if ahead > 0:
+                note.title = "Waiting for the model"
+                note.body = f"{ahead} run{'s' if ahead > 1 else ''} from other tabs ahead of yours."
+            else:
+                note.title, note.body = "Running", "Starting…"
+
+        def on_progress(stage: str, done: dict[str, float]) -> None:
+            note.title = f"Running: {stage}"
+            note.body = _seconds(done) or "…"
+            progress_bar.value = 100.0 * min(len(done), len(EXPECTED_STAGES)) / (len(EXPECTED_STAGES) + 1)
+
+        def job() -> RunResult:
+            with self.state.lock:
+                self._queued = False
+                if self.state.closed:
+                    raise CancelledError()
+                sample, options, cache = self.state.sample, self.state.options, self.state.cache
+                self.state.runs += 1
+                index = self.state.runs
+            started[0] = time.perf_counter()
+            return self.app.engine.compute(sample, options, cache, index=index, progress=on_progress)
+
+        try:
+            future = self.app.queue.submit(job, owner=self, on_position=on_position)
+        except Exception:
+            with self.state.lock:
+                self._queued = False
+            note.remove()
+            raise
+        try:
+            result = future.result()
+        except CancelledError:
+            note.remove()
+            return None
+        except Exception as error:
+            note.title, note.body, note.loading, note.color = "Run failed", f"{type(error).__name__}: {error}", False, "red"
+            note.with_close_button = True
+            raise
+        timings = dict(extra or {})
+        if started[0]:
+            timings["queue"] = max(0.0, started[0] - t0 - sum(timings.values()))
+        self.show(result, note=note, t0=t0, timings=timings)
+        return result
+
+    def show(self, result: RunResult, *, note: Any = None, t0: float | None = None, timings: dict[str, float] | None = None,
+             clouds: dict[str, Cloud] | None = None) -> None:
+        """Put a finished run on screen: clouds first (the latency that matters), then panels and the log."""
+        with self._draw_lock:
+            with self.state.lock:
+                if self.state.closed or (self.state.result is not None and result.index < self.state.result.index):
+                    return
+                self.state.result = result
+            timings = {**(timings or {}), **result.timings}
+            start = time.perf_counter()
+            if clouds is None:
+                clouds, cloud_notes = build_clouds(result, max_points=self.app.max_points)
+            else:
+                cloud_notes = []
+            self.clouds = clouds
+            self.frames, drawn = draw_clouds(self.client.scene, clouds, self.state.view)
+            self.client.flush()
+            timings["clouds"] = time.perf_counter() - start
+            total = time.perf_counter() - t0 if t0 is not None else None
+            if not self._camera_set:
+                self.reset_camera()
+        start = time.perf_counter()
+        self._update_panels(result, cloud_notes, drawn)
+        timings["panels"] = time.perf_counter() - start
+        start = time.perf_counter()
+        self.recording.log_run(result, clouds)
+        timings["rerun"] = time.perf_counter() - start
+        if total is not None:
+            self.last_timing = {"to_clouds": total, **timings}
+        self.panels.input.progress.value = 100.0
+        if note is not None:
+            head = f"Clouds in {total:.2f} s" if total is not None else "Done"
+            note.title = f"Done: {head}"
+            note.body = _seconds({k: v for k, v in timings.items() if v >= 0.0005})
+            note.loading, note.with_close_button, note.auto_close_seconds = False, True, 8.0
+        with self.shown:
+            self.shown.notify_all()
+
+    def _update_panels(self, result: RunResult, cloud_notes: list[str], drawn: dict[str, int]) -> None:
+        p = self.panels
+        pictures, scale_text = gui_pictures(result)
+        with self.client.atomic():
+            for key, handle in p.layers.images.items():
+                if key in pictures:
+                    handle.image = pictures[key]
+                    handle.visible = True
+                else:
+                    handle.visible = False
+            p.layers.scale.content = scale_text
+            p.metrics.content = metrics_markdown(result)
+            overrides = ", ".join(f"{k}: {v}" for k, v in result.layers.overrides.items()) or "none"
+            reran = ", ".join(STAGE_LABELS.get(s, s) for s in result.recomputed) or "nothing (all cached)"
+            p.debug.summary.content = f"**Overrides:** {overrides}  \n**Ran this time:** {reran}"
+            s = result.sample
+            h, w = s.size
+            truth = [n for n, v in (("mask", s.mask), ("depth", s.depth), ("normals", s.normals), ("K", s.K)) if v is not None]
+            fov_y = math.degrees(2 * math.atan2(h / 2, result.K[1, 1]))
+            notes = list(dict.fromkeys([*self.state.input_notes, *result.notes, *cloud_notes]))
+            lines = [
+                f"**{s.name}** ({self.state.source}), {w}x{h}",
+                f"Ground truth: {', '.join(truth) or 'none'}",
+                f"K from {result.K_source}: fx {result.K[0, 0]:.1f}, fy {result.K[1, 1]:.1f} (vertical FOV {fov_y:.1f}°)",
+                f"Depth model: {self.app.engine.depth_name}",
+                *[f"- {n}" for n in notes],
+            ]
+            p.input.status.content = "  \n".join(lines)
+            p.view.note.content = "Points: " + ", ".join(f"{CLOUD_TITLES[n]} {c:,}" for n, c in drawn.items())
+
+    # --- the 3D view ---------------------------------------------------------------------------
+
+    def on_view(self, event: viser.GuiEvent) -> None:
+        p, v = self.panels.view, self.state.view
+        v.point_size = float(p.point_size.value) / 1000.0
+        v.color_by = p.color_by.value
+        v.mask_only = bool(p.mask_only.value)
+        v.min_confidence = float(p.min_confidence.value)
+        v.spacing = float(p.spacing.value)
+        v.frustums = bool(p.frustums.value)
+        v.show = {name: bool(box.value) for name, box in p.show.items()}
+        if v.color_by == "depth error" and not any(c.error is not None for c in self.clouds.values()):
+            self.notify("No ground truth", "Depth error needs a ground-truth depth map: colouring by RGB.", seconds=5)
+        self.redraw()
+
+    def redraw(self) -> None:
+        """Redraw the clouds from the last run (no model call); concurrent requests collapse into one."""
+        self._redraw_wanted = True
+        if not self._draw_lock.acquire(blocking=False):
+            return  # whoever holds the lock redraws with the latest settings
+        try:
+            while self._redraw_wanted:
+                self._redraw_wanted = False
+                if self.clouds:
+                    self.frames, drawn = draw_clouds(self.client.scene, self.clouds, self.state.view)
+                    self.panels.view.note.content = "Points: " + ", ".join(
+                        f"{CLOUD_TITLES[n]} {c:,}" for n, c in drawn.items())
+        finally:
+            self._draw_lock.release()
+
+    def reset_camera(self) -> None:
+        """Look at the clouds from behind and above their cameras (OpenCV frame, y down)."""
+        z = scene_centre(self.clouds)
+        spread = self.state.view.spacing * max(len(self.clouds) - 1, 0)
+        camera = self.client.camera
+        camera.up_direction = (0.0, -1.0, 0.0)
+        camera.position = (0.0, -0.35 * z, -0.6 * z - 0.7 * spread)
+        camera.look_at = (0.0, 0.0, z)
+        self._camera_set = True
+
+    # --- exports -------------------------------------------------------------------------------
+
+    def _result(self) -> RunResult:
+        result = self.state.result
+        if result is None:
+            raise UploadError("nothing to export yet: run GHOST first")
+        return result
+
+    def _send(self, filename: str, data: bytes) -> None:
+        self.client.send_file_download(filename, data, save_immediately=True)
+        self.notify("Download ready", f"{filename} ({len(data) / 2**20:.1f} MB)", seconds=5)
+
+    def render_clouds(self) -> dict[str, np.ndarray]:
+        """Each visible cloud rendered alone from the current view, moved to the centre (for the figure)."""
+        renders = {}
+        with self._draw_lock:
+            names = [n for n in CLOUDS if n in self.frames and self.state.view.show.get(n, True)]
+            saved = {n: (tuple(f.position), f.visible) for n, f in self.frames.items()}
+            try:
+                for name in names:
+                    for other, frame in self.frames.items():
+                        frame.visible = other == name
+                    self.frames[name].position = (0.0, 0.0, 0.0)
+                    renders[name] = self.client.get_render(*RENDER_SIZE, timeout=20.0)
+                    self.frames[name].position = saved[name][0]
+            finally:
+                for n, (position, visible) in saved.items():
+                    self.frames[n].position, self.frames[n].visible = position, visible
+        return renders
+
+    def on_export_figure(self, event: viser.GuiEvent) -> None:
+        result = self._result()
+        image = export.figure(result, self.render_clouds())
+        self._send(f"ghost-{export.safe_stem(result.sample.name)}-figure.png", export.encode_png(image))
+
+    def on_export_cloud(self, name: str, event: viser.GuiEvent) -> None:
+        result = self._result()
+        if name == "gt" and result.gt_depth is None:
+            raise UploadError("this frame has no ground-truth depth: upload one in Input → Ground truth")
+        fmt = self.panels.export.cloud_format.value
+        self._send(f"ghost-{export.safe_stem(result.sample.name)}-{name}.{fmt}", export.cloud_bytes(result, name, fmt))
+
+    def on_export_layers(self, event: viser.GuiEvent) -> None:
+        result = self._result()
+        self._send(f"ghost-{export.safe_stem(result.sample.name)}-layers.npz", export.layers_npz(result))
+
+    def on_export_recording(self, event: viser.GuiEvent) -> None:
+        self.recording.stream.flush()
+        self._send(self.recording.path.name, self.recording.path.read_bytes())
+
+    # --- lifecycle -----------------------------------------------------------------------------
+
+    def start(self, initial: tuple[Sample, RunResult, dict, dict[str, Cloud], list[str]] | None) -> None:
+        """Show the server's preprocessed sample at once, so the first view is not empty."""
+        if initial is None:
+            self.panels.input.status.content = "Upload a photo to start."
+            return
+        sample, result, cache, clouds, notes = initial
+        self.state.set_input(sample, source="sample", notes=notes, original_size=sample.size)
+        with self.state.lock:
+            self.state.cache = dict(cache)  # immutable entries: sharing them costs no memory
+            self.state.runs = result.index
+        self.show(result, clouds=clouds)
+
+    def close(self) -> None:
+        """The tab closed: cancel its waiting run, close its recording, drop its arrays."""
+        self.state.free()
+        self.app.queue.cancel_owner(self)
+        self.recording.close()
+        self.clouds, self.frames = {}, {}
+        with self.shown:
+            self.shown.notify_all()

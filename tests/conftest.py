@@ -1,0 +1,37 @@
+"""Shared fixtures: where the shared data lives (override with GHOST_SHARED_DATA), skipping when absent."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+SHARED_DATA = Path(os.environ.get("GHOST_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+
+
+def _shared(relative: str) -> Path:
+    path = SHARED_DATA / relative
+    if not path.exists():
+        pytest.skip(f"shared data not found: {path} (set GHOST_SHARED_DATA)")
+    return path
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    return _shared("")
+
+
+@pytest.fixture(scope="session")
+def cleargrasp_real_dir() -> Path:
+    return _shared("cleargrasp-sample/real-val/d435")
+
+
+@pytest.fixture(scope="session")
+def cleargrasp_synthetic_dir() -> Path:
+    return _shared("cleargrasp-sample/synthetic-val/square-plastic-bottle-val")
+
+
+@pytest.fixture(scope="session")
+def synth_val_dir() -> Path:
+    return _shared("synth-v1/val")

@@ -1,0 +1,112 @@
+"""Weights directories: bit-exact round trip, and clear refusals of anything tampered with."""
+
+import json
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from ghost.checkpoint import CheckpointError, init_weights, load_stages, save_stages
+from ghost.models.registry import NETWORKS
+
+
+@pytest.fixture(scope="module")
+def lite_dir(tmp_path_factory):
+    return init_weights(tmp_path_factory.mktemp("w") / "lite", size="lite", seed=3)
+
+
+def test_manifest_describes_untrained_lite_weights(lite_dir):
+    manifest = json.loads((lite_dir / "manifest.json").read_text())
+    assert manifest["format_version"] == 1
+    assert manifest["size"] == "lite"
+    assert manifest["backbone"]["kind"] == "lite"
+    assert manifest["provenance"]["trained"] is False
+    assert set(manifest["stages"]) == set(NETWORKS)
+    assert sorted(p.name for p in lite_dir.glob("*.safetensors")) == sorted(
+        ["backbone.safetensors"] + [f"{n}.safetensors" for n in NETWORKS]
+    )
+
+
+def test_round_trip_is_bit_exact(lite_dir, tmp_path):
+    backbone, networks, manifest = load_stages(lite_dir)
+    copy = save_stages(
+        tmp_path / "copy", size="lite", backbone_spec=manifest["backbone"], backbone=backbone,
+        networks=networks, provenance=manifest["provenance"],
+    )
+    for name in ["backbone", *NETWORKS]:
+        a = load_file(str(lite_dir / f"{name}.safetensors"))
+        b = load_file(str(copy / f"{name}.safetensors"))
+        assert a.keys() == b.keys()
+        assert all(torch.equal(a[k], b[k]) for k in a)
+    _, reloaded, _ = load_stages(copy)
+    for name in NETWORKS:
+        for (ka, va), (kb, vb) in zip(networks[name].state_dict().items(), reloaded[name].state_dict().items()):
+            assert ka == kb and torch.equal(va, vb)
+
+
+def test_tampered_weights_file_is_rejected_by_name(lite_dir, tmp_path):
+    import shutil
+
+    broken = shutil.copytree(lite_dir, tmp_path / "broken")
+    path = broken / "dafnet.safetensors"
+    data = bytearray(path.read_bytes())
+    data[-1] ^= 0xFF  # flip bits inside the last tensor
+    path.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match=r"dafnet\.safetensors.*SHA-256"):
+        load_stages(broken)
+
+
+def test_truncated_file_without_hash_is_rejected_by_name(lite_dir, tmp_path):
+    import shutil
+
+    broken = shutil.copytree(lite_dir, tmp_path / "truncated")
+    manifest = json.loads((broken / "manifest.json").read_text())
+    del manifest["sha256"]
+    (broken / "manifest.json").write_text(json.dumps(manifest))
+    path = broken / "transdecomp.safetensors"
+    path.write_bytes(path.read_bytes()[:100])
+    with pytest.raises(CheckpointError, match=r"transdecomp\.safetensors.*not a readable safetensors"):
+        load_stages(broken)
+
+
+def test_shape_mismatch_names_file_and_tensor(lite_dir, tmp_path):
+    import shutil
+
+    broken = shutil.copytree(lite_dir, tmp_path / "shapes")
+    manifest = json.loads((broken / "manifest.json").read_text())
+    manifest["stages"]["geosemtransnet"]["config"]["dino_dim"] = 96
+    (broken / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(CheckpointError, match=r"geosemtransnet\.safetensors: tensor '.*' has shape"):
+        load_stages(broken)
+
+
+def test_wrong_format_version_and_missing_pieces(lite_dir, tmp_path):
+    import shutil
+
+    with pytest.raises(CheckpointError, match="does not exist.*--weights"):
+        load_stages(tmp_path / "nowhere")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(CheckpointError, match="manifest.json is missing"):
+        load_stages(tmp_path / "empty")
+
+    future = shutil.copytree(lite_dir, tmp_path / "future")
+    manifest = json.loads((future / "manifest.json").read_text())
+    manifest["format_version"] = 99
+    (future / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(CheckpointError, match="format_version 99"):
+        load_stages(future)
+
+    missing = shutil.copytree(lite_dir, tmp_path / "missing")
+    (missing / "transdino.safetensors").unlink()
+    with pytest.raises(CheckpointError, match=r"missing weights file .*transdino\.safetensors"):
+        load_stages(missing)
+
+
+def test_full_size_weights_build_with_a_random_dinov3(tmp_path):
+    root = init_weights(tmp_path / "full", size="full")
+    manifest = json.loads((root / "manifest.json").read_text())
+    assert manifest["backbone"] == {"kind": "dinov3", "path": "dinov3"}
+    assert manifest["provenance"]["random_dinov3"] is True
+    backbone, networks, _ = load_stages(root)
+    assert backbone.dim == 384
+    assert networks["transdino"].config.dino_dim == 384

@@ -1,0 +1,71 @@
+"""`ghost init-weights` and `ghost run` end to end, in a subprocess, as a user calls them."""
+
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+
+def ghost(*args, cwd=None):
+    return subprocess.run(
+        [sys.executable, "-m", "ghost.cli", *map(str, args)], capture_output=True, text=True, cwd=cwd, timeout=300
+    )
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory):
+    out = tmp_path_factory.mktemp("w") / "lite"
+    result = ghost("init-weights", "--size", "lite", "--out", out)
+    assert result.returncode == 0, result.stderr
+    return out
+
+
+EXPECTED = {
+    "rgb.png", "mask.png", "alpha.png", "foreground.png", "normal.png", "confidence.png",
+    "textured.png", "composite.png", "layers.npz", "figure.png",
+}
+
+
+def test_run_writes_every_layer(weights, cleargrasp_real_dir, tmp_path):
+    image = cleargrasp_real_dir / "000000080-transparent-rgb-img.jpg"
+    result = ghost("run", image, "--weights", weights, "--out", tmp_path / "out")
+    assert result.returncode == 0, result.stderr
+    assert "untrained" in result.stderr
+    folder = tmp_path / "out" / image.stem
+    assert {p.name for p in folder.iterdir()} == EXPECTED
+    layers = np.load(folder / "layers.npz")
+    assert set(layers.files) == {"mask", "alpha", "foreground", "normal", "confidence", "textured", "composite"}
+    assert layers["composite"].shape == (720, 1280, 3)
+    assert layers["normal"].shape == (720, 1280, 3)
+    assert cv2.imread(str(folder / "alpha.png")).shape == (720, 1280, 3)
+    figure = cv2.imread(str(folder / "figure.png"))
+    assert figure.shape[1] > 7 * figure.shape[0] / 2  # a strip of eight captioned panels
+
+
+def test_run_reports_bad_images_and_keeps_going(weights, tmp_path):
+    good = tmp_path / "good.png"
+    cv2.imwrite(str(good), np.full((48, 64, 3), 128, np.uint8))
+    corrupt = tmp_path / "corrupt.png"
+    corrupt.write_bytes(b"\x89PNG\r\n\x1a\nnot really")
+    result = ghost("run", corrupt, tmp_path / "missing.jpg", good, "--weights", weights, "--out", tmp_path / "out")
+    assert result.returncode == 1
+    errors = [line for line in result.stderr.splitlines() if line.startswith("ghost: error")]
+    assert len(errors) == 2
+    assert "corrupt.png" in errors[0] and "missing.jpg" in errors[1]
+    assert (tmp_path / "out" / "good" / "figure.png").is_file()
+
+
+def test_wrong_size_mask_and_missing_weights(weights, tmp_path):
+    image = tmp_path / "image.png"
+    cv2.imwrite(str(image), np.zeros((48, 64, 3), np.uint8))
+    mask = tmp_path / "mask.png"
+    cv2.imwrite(str(mask), np.zeros((40, 40), np.uint8))
+    result = ghost("run", image, "--mask", mask, "--weights", weights, "--out", tmp_path / "out")
+    assert result.returncode == 1
+    assert "must be the same size" in result.stderr
+
+    result = ghost("run", image, "--weights", tmp_path / "nope", "--out", tmp_path / "out")
+    assert result.returncode == 2
+    assert result.stderr.strip().count("\n") == 0 and "does not exist" in result.stderr

@@ -1,0 +1,144 @@
+"""``ghost eval`` end to end on synth-v1 frames, with the ``file`` model fed by depth maps written here."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from ghost.data import open_dataset
+from ghost.data.io import write_depth
+from ghost.downstream import get_depth_model
+from ghost.evaluate import ABLATIONS, add_eval_arguments, evaluate, run_eval_command
+from ghost.layers import GhostLayers
+
+
+class OraclePipeline:
+    """A real pipeline's interface answered with the ground truth, to check evaluate's bookkeeping.
+
+    composite = the painted image (the ablations return the photo unchanged), mask = the gt mask,
+    normal = the gt normals, alpha = 0 (so TransDecomp's reconstruction is the background B).
+    """
+
+    trained = True
+
+    def __init__(self, samples) -> None:
+        self.by_image = {s.rgb.tobytes(): s for s in samples}
+        self.calls: list[tuple[str, tuple[str, ...]]] = []
+
+    def __call__(self, rgb, *, mask=None, normals=None, skip=()) -> GhostLayers:
+        s = self.by_image[rgb.tobytes()]
+        self.calls.append((s.name, tuple(skip)))
+        zeros = np.zeros(s.size, np.float32)
+        composite = rgb if skip else s.opaque_rgb
+        return GhostLayers(
+            rgb=rgb, mask_prob=s.mask.astype(np.float32), mask=s.mask, alpha=zeros, foreground=zeros,
+            normal=np.where(s.mask[..., None], s.normals, 0).astype(np.float32), confidence=zeros,
+            textured=composite, composite=composite, input_size=s.size, model_size=s.size,
+        )  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def frames(synth_val_dir):
+    return [open_dataset(synth_val_dir)[i] for i in range(3)]
+
+
+def write_maps(root, frames, *, transform=lambda d: d, ablate=False) -> None:
+    """raw: the background's depth (a model that sees through glass); ghost and opaque: the truth."""
+    for s in frames:
+        write_depth(root / s.name / "raw.npy", transform(s.background_depth))
+        write_depth(root / s.name / "ghost.npy", transform(s.depth))
+        write_depth(root / s.name / "opaque.exr", transform(s.depth))
+        for row in ABLATIONS if ablate else ():
+            write_depth(root / s.name / f"{row}.npy", transform(s.background_depth * 1.02))
+
+
+def read_csv(path):
+    with path.open() as handle:
+        return list(csv.DictReader(handle))
+
+
+def test_metric_model_with_ablations(synth_val_dir, frames, tmp_path):
+    write_maps(tmp_path / "depth", frames, ablate=True)
+    pipeline = OraclePipeline(frames)
+    out = tmp_path / "eval"
+    summary = evaluate(synth_val_dir, get_depth_model(f"file:{tmp_path / 'depth'}"), pipeline, out,
+                       ablate=True, limit=3, progress=False)  # fmt: skip
+    assert list(summary) == ["raw", "tdino+gstnet", "tdino+daf+gstnet", "tdino+tdecomp+gstnet", "ghost", "opaque"]
+    assert sorted(set(skip for _, skip in pipeline.calls)) == sorted({(), *ABLATIONS.values()})
+    ghost, raw = summary["ghost"], summary["raw"]
+    assert ghost["rmse"] == pytest.approx(0, abs=1e-6) and ghost["delta_1.01"] == 1.0
+    assert raw["rmse"] > 0.005 and raw["delta_1.01"] < 0.9
+    assert ghost["normal_mean"] < raw["normal_mean"]
+    assert summary["opaque"]["rmse"] == pytest.approx(0, abs=1e-6)
+    written = json.loads((out / "summary.json").read_text())
+    assert all(written[row] == pytest.approx(values) for row, values in summary.items())
+
+    stages = json.loads((out / "stages.json").read_text())
+    assert stages["transdino"]["miou"] == 1.0 and stages["dafnet"]["mean"] == pytest.approx(0, abs=1e-3)
+    l1 = np.mean([np.abs(s.background - s.rgb)[s.mask].mean() for s in frames])  # alpha = 0: B vs I
+    assert stages["transdecomp"]["l1"] == pytest.approx(l1, rel=1e-5)
+
+    lines = read_csv(out / "frames.csv")
+    assert len(lines) == 3 * 6 and {line["frame"] for line in lines} == {"000000000", "000000001", "000000002"}
+    assert [line["row"] for line in read_csv(out / "summary.csv")] == list(summary)
+    table = (out / "summary.md").read_text()
+    assert "| Method | RMSE ↓ | REL ↓" in table and "+ GHOST |" in table and "3 of 3 frames" in table
+    assert table.count("\n|") == 2 + 6  # header, rule and one line per row
+
+
+def test_relative_model_is_aligned_and_a_failed_frame_is_skipped(synth_val_dir, frames, tmp_path):
+    root = tmp_path / "depth"
+    write_maps(root, frames, transform=lambda d: 2 * d + 0.5)  # relative: gt = 0.5 pred - 0.25
+    (root / "model.json").write_text(json.dumps({"name": "relative", "metric": False}))
+    (root / "000000001" / "ghost.npy").unlink()
+    summary = evaluate(synth_val_dir, get_depth_model(f"file:{root}"), OraclePipeline(frames), tmp_path / "eval",
+                       limit=3, progress=False)  # fmt: skip
+    assert summary["ghost"]["rmse"] == pytest.approx(0, abs=1e-5)
+    lines = read_csv(tmp_path / "eval" / "frames.csv")
+    failed = [line for line in lines if line["error"]]
+    assert len(failed) == 1 and failed[0]["frame"] == "000000001" and "000000001/ghost" in failed[0]["error"]
+    scored = [line for line in lines if not line["error"]]
+    assert len(scored) == 2 * 3 and {line["frame"] for line in scored} == {"000000000", "000000002"}
+    assert all(float(line["scale"]) == pytest.approx(0.5, rel=1e-4) for line in scored if line["row"] == "ghost")
+    assert "2 of 3 frames" in (tmp_path / "eval" / "summary.md").read_text()
+
+
+def test_frames_without_ground_truth_fail_cleanly(tmp_path):
+    import cv2
+
+    (tmp_path / "photos").mkdir()
+    cv2.imwrite(str(tmp_path / "photos" / "a.png"), np.zeros((8, 8, 3), np.uint8))
+    (tmp_path / "depth").mkdir()
+    summary = evaluate(tmp_path / "photos", get_depth_model(f"file:{tmp_path / 'depth'}"), None, tmp_path / "eval",
+                       progress=False)  # fmt: skip
+    assert summary == {}
+    assert "ground truth" in read_csv(tmp_path / "eval" / "frames.csv")[0]["error"]
+    assert not (tmp_path / "eval" / "stages.json").exists()
+
+
+def test_arguments():
+    parser = argparse.ArgumentParser()
+    add_eval_arguments(parser)
+    args = parser.parse_args(["--data", "d", "--depth", "file:x", "--out", "o", "--ablate", "--limit", "2"])
+    assert (args.depth, args.ablate, args.limit, args.weights, args.depth_weights, args.align) == (
+        "file:x", True, 2, None, None, "scale_shift"
+    )  # fmt: skip
+
+
+def test_command_with_a_real_untrained_pipeline(synth_val_dir, frames, tmp_path, capsys):
+    """The real GhostPipeline with random lite weights, through the command entry the CLI calls."""
+    checkpoint = pytest.importorskip("ghost.checkpoint", reason="the pipeline is not importable yet")
+    weights = checkpoint.init_weights(tmp_path / "weights", size="lite")
+    write_maps(tmp_path / "depth", frames[:1])
+    args = argparse.Namespace(
+        data=synth_val_dir, depth=f"file:{tmp_path / 'depth'}", weights=weights, ablate=False,
+        out=tmp_path / "eval", limit=1, depth_weights=None, align="scale_shift",
+    )  # fmt: skip
+    assert run_eval_command(args) == 0
+    assert "untrained" in capsys.readouterr().out
+    assert set(json.loads((tmp_path / "eval" / "summary.json").read_text())) == {"raw", "ghost", "opaque"}
+    assert set(json.loads((tmp_path / "eval" / "stages.json").read_text())) == {"transdino", "dafnet", "transdecomp"}

@@ -1,0 +1,93 @@
+"""GhostPipeline on random weights: every layer at the input resolution, overrides, the real ClearGrasp frame."""
+
+import numpy as np
+import pytest
+
+from ghost.checkpoint import init_weights
+from ghost.pipeline import GhostPipeline
+
+
+@pytest.fixture(scope="module")
+def pipeline(tmp_path_factory):
+    return GhostPipeline.from_pretrained(init_weights(tmp_path_factory.mktemp("w") / "lite", size="lite"))
+
+
+def _check_layers(layers, h, w):
+    assert layers.input_size == (h, w)
+    assert layers.model_size == (256, 256)
+    for name, array in layers.arrays().items():
+        assert array.shape[:2] == (h, w), name
+        assert np.isfinite(array).all(), name
+    outside = ~layers.mask
+    # TransDecomp's outputs, the normals and the confidence are exactly 0 outside the mask.
+    for name in ("alpha", "foreground", "confidence"):
+        assert np.all(getattr(layers, name)[outside] == 0), name
+    assert np.all(layers.normal[outside] == 0)
+    assert np.allclose(np.linalg.norm(layers.normal[layers.mask], axis=-1), 1, atol=1e-4)
+    assert layers.alpha.min() >= 0 and layers.alpha.max() <= 1
+    assert np.array_equal(layers.composite[outside], layers.rgb[outside])
+    assert np.array_equal(layers.composite[layers.mask], layers.textured[layers.mask])
+
+
+@pytest.mark.parametrize("h, w", [(256, 256), (192, 256), (301, 177), (720, 1280)])
+def test_layers_at_input_resolution(pipeline, h, w):
+    rgb = np.random.default_rng(0).random((h, w, 3), dtype=np.float32)
+    mask = np.zeros((h, w), bool)
+    mask[h // 4 : 3 * h // 4, w // 3 : 2 * w // 3] = True
+    layers = pipeline(rgb, mask=mask)
+    _check_layers(layers, h, w)
+    assert np.array_equal(layers.mask, mask)
+    assert layers.overrides == {"transdino": "given"}
+    assert set(layers.timings) == {"backbone", "transdecomp", "dafnet", "geosemtransnet"}
+    assert layers.trained is False
+
+
+def test_predicted_mask_path_and_determinism(pipeline):
+    rgb = np.random.default_rng(1).random((200, 300, 3), dtype=np.float32)
+    a, b = pipeline(rgb), pipeline(rgb)
+    _check_layers(a, 200, 300)
+    assert "transdino" in a.timings and not a.overrides
+    for name, array in a.arrays().items():
+        assert np.array_equal(array, b.arrays()[name]), name
+
+
+def test_ablation_overrides(pipeline):
+    rgb = np.random.default_rng(2).random((128, 160, 3), dtype=np.float32)
+    mask = np.zeros((128, 160), bool)
+    mask[30:90, 40:120] = True
+    skipped = pipeline(rgb, mask=mask, skip=("transdecomp", "dafnet"))
+    assert skipped.overrides == {"transdino": "given", "transdecomp": "skipped", "dafnet": "skipped"}
+    assert not skipped.alpha.any() and not skipped.foreground.any() and not skipped.normal.any()
+    assert not skipped.confidence.any()
+
+    normals = np.zeros((128, 160, 3), np.float32)
+    normals[..., 2] = -1.0  # facing the camera
+    given = pipeline(rgb, mask=mask, normals=normals)
+    assert given.overrides["dafnet"] == "given"
+    np.testing.assert_allclose(given.normal[mask], normals[mask], atol=1e-6)
+    assert not given.normal[~mask].any()
+
+
+def test_bad_inputs_are_refused_clearly(pipeline):
+    rgb = np.zeros((64, 64, 3), np.float32)
+    with pytest.raises(ValueError, match="mask has size"):
+        pipeline(rgb, mask=np.zeros((32, 64), bool))
+    with pytest.raises(ValueError, match="cannot skip"):
+        pipeline(rgb, skip=("transdino",))
+    with pytest.raises(ValueError, match=r"\(H, W, 3\)"):
+        pipeline(np.zeros((64, 64), np.float32))
+
+
+def test_real_cleargrasp_frame(pipeline, cleargrasp_real_dir):
+    from ghost.data.io import read_image
+
+    rgb = read_image(cleargrasp_real_dir / "000000080-transparent-rgb-img.jpg")
+    assert rgb.shape == (720, 1280, 3)
+    layers = pipeline(rgb)
+    _check_layers(layers, 720, 1280)
+
+
+def test_bf16_autocast_runs(tmp_path):
+    pipeline = GhostPipeline.from_pretrained(init_weights(tmp_path / "w", size="lite"), bf16=True)
+    layers = pipeline(np.random.default_rng(3).random((96, 128, 3), dtype=np.float32))
+    _check_layers(layers, 96, 128)

@@ -1,0 +1,69 @@
+"""A few training steps on 4 synth-v1 frames: the loss goes down, and --resume continues bit-exactly."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from ghost.data import open_dataset
+from ghost.train.cache import encode_samples
+from ghost.train.loop import TrainConfig, cosine_lr, train
+from ghost.train.stages import TransDecompTask
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "synth-v1" / "train"
+SIZE = (64, 64)
+
+pytestmark = pytest.mark.skipif(not DATA.is_dir(), reason=f"needs synth-v1 at {DATA}")
+
+
+@pytest.fixture(scope="module")
+def frames() -> dict[str, torch.Tensor]:
+    return encode_samples(open_dataset(DATA)[:4], SIZE)
+
+
+def _task(frames, seed: int = 0) -> TransDecompTask:
+    torch.manual_seed(seed)
+    return TransDecompTask(frames, frames, SIZE, upstream={}, min_crop=0.9)
+
+
+def _config(**changes) -> TrainConfig:
+    base = dict(epochs=8, batch_size=2, bf16=False, checkpoint_every=3, lr=3e-3, lr_min=3e-4)
+    return TrainConfig(**{**base, **changes})
+
+
+def test_cosine_schedule_runs_from_lr_to_lr_min():
+    assert cosine_lr(0, 100, 1e-3, 1e-4) == pytest.approx(1e-3)
+    assert cosine_lr(50, 100, 1e-3, 1e-4) == pytest.approx(5.5e-4)
+    assert cosine_lr(100, 100, 1e-3, 1e-4) == pytest.approx(1e-4)
+
+
+def test_training_lowers_the_validation_loss(frames, tmp_path):
+    task = _task(frames)
+    task.net.eval()
+    with torch.inference_mode():
+        before = task.validate()["val_rec_l1"]
+    train(task, _config(), tmp_path, progress=False, log=lambda _: None)
+    task.net.eval()
+    with torch.inference_mode():
+        after = task.validate()["val_rec_l1"]
+    assert after < before * 0.9
+    lines = (tmp_path / "metrics.csv").read_text().splitlines()
+    assert lines[0].startswith("epoch,step,lr,train_loss") and len(lines) == 1 + 8
+
+
+def test_resume_continues_bit_exactly(frames, tmp_path):
+    straight = _task(frames)
+    train(straight, _config(max_steps=6), tmp_path / "a", progress=False, log=lambda _: None)
+
+    first = _task(frames)
+    train(first, _config(max_steps=3), tmp_path / "b", progress=False, log=lambda _: None)
+    resumed = _task(frames, seed=123)  # a different init: everything must come from the checkpoint
+    summary = train(resumed, _config(max_steps=6), tmp_path / "b", resume=True, progress=False, log=lambda _: None)
+
+    assert summary["step"] == 6
+    a, b = straight.net.state_dict(), resumed.net.state_dict()
+    assert a.keys() == b.keys()
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
