@@ -193,7 +193,7 @@ class Tab:
     def on_frame(self, event: viser.GuiEvent) -> None:
         name = self.panels.input.frame.value
         t0 = time.perf_counter()
-        sample = self.app.dataset.load(name) if hasattr(self.app.dataset, "load") else self.app.dataset[self.app.frame_names.index(name)]
+        sample = self.app.dataset.by_name(name)
         decoded = time.perf_counter() - t0
         original = sample.size
         sample, shrunk = fit_for_models(sample)

@@ -1,6 +1,7 @@
 # Sourced by scripts/demo.sh and scripts/test.sh: create .venv once and keep it in step with pyproject.toml.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+source "$ROOT/scripts/system-deps.sh" ${GHOST_SYSTEM_DEPS:-}
 VENV="${GHOST_VENV:-$ROOT/.venv}"
 PY="$VENV/bin/python"
 STAMP="$VENV/.ghost-installed"

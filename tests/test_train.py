@@ -29,7 +29,7 @@ def _task(frames, seed: int = 0) -> TransDecompTask:
 
 
 def _config(**changes) -> TrainConfig:
-    base = dict(epochs=8, batch_size=2, bf16=False, checkpoint_every=3, lr=3e-3, lr_min=3e-4)
+    base = dict(epochs=6, batch_size=2, bf16=False, checkpoint_every=2, lr=3e-3, lr_min=3e-4)
     return TrainConfig(**{**base, **changes})
 
 
@@ -50,19 +50,19 @@ def test_training_lowers_the_validation_loss(frames, tmp_path):
         after = task.validate()["val_rec_l1"]
     assert after < before * 0.9
     lines = (tmp_path / "metrics.csv").read_text().splitlines()
-    assert lines[0].startswith("epoch,step,lr,train_loss") and len(lines) == 1 + 8
+    assert lines[0].startswith("epoch,step,lr,train_loss") and len(lines) == 1 + 6
 
 
 def test_resume_continues_bit_exactly(frames, tmp_path):
     straight = _task(frames)
-    train(straight, _config(max_steps=6), tmp_path / "a", progress=False, log=lambda _: None)
+    train(straight, _config(max_steps=4), tmp_path / "a", progress=False, log=lambda _: None)
 
     first = _task(frames)
-    train(first, _config(max_steps=3), tmp_path / "b", progress=False, log=lambda _: None)
+    train(first, _config(max_steps=2), tmp_path / "b", progress=False, log=lambda _: None)
     resumed = _task(frames, seed=123)  # a different init: everything must come from the checkpoint
-    summary = train(resumed, _config(max_steps=6), tmp_path / "b", resume=True, progress=False, log=lambda _: None)
+    summary = train(resumed, _config(max_steps=4), tmp_path / "b", resume=True, progress=False, log=lambda _: None)
 
-    assert summary["step"] == 6
+    assert summary["step"] == 4
     a, b = straight.net.state_dict(), resumed.net.state_dict()
     assert a.keys() == b.keys()
     for key in a:

@@ -1,0 +1,187 @@
+"""``ghost-viz``: the viser app. Drop in a photo of glass, see every GHOST layer and both depths in 3D.
+
+    ghost-viz [--host 127.0.0.1] [--port 8080] [--weights DIR] [--depth NAME] [--data DIR] [--session-dir DIR]
+
+The server binds loopback unless told otherwise (viser has no authentication: reach it from another
+machine through ``ssh -L 8080:127.0.0.1:8080``). It loads the models once, processes a sample so the
+first view is not empty, and then gives every browser tab its own ``Tab`` (GUI, state, scene, rerun
+recording). All model calls of all tabs share one ``ModelQueue``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import viser
+
+from ghost.checkpoint import CheckpointError
+from ghost.data import Sample, open_dataset
+from ghost.downstream import available_depth_models
+
+from ghost_viz.engine import Engine
+from ghost_viz.inputs import fit_for_models
+from ghost_viz.scene import MAX_CLOUD_POINTS, Cloud, build_clouds
+from ghost_viz.state import RunOptions, RunResult
+from ghost_viz.tab import Tab
+from ghost_viz.worker import ModelQueue
+
+log = logging.getLogger("ghost_viz")
+
+LOOPBACK = {"127.0.0.1", "localhost", "::1"}
+DEFAULT_DEPTH = "mono-lite"
+SAMPLES_DIR = Path(__file__).resolve().parent.parent / "assets" / "samples"
+Initial = tuple[Sample, RunResult, dict, dict[str, Cloud], list[str]]
+
+
+def demo_sample(height: int = 480, width: int = 640) -> Sample:
+    """A drawn stand-in frame (a checkered table seen through a glass ellipse), for when no sample is on disk."""
+    v, u = np.mgrid[0:height, 0:width].astype(np.float32)
+    checks = ((u // 40 + (v // 40)) % 2).astype(np.float32)
+    rgb = np.stack([0.55 + 0.3 * checks, 0.5 + 0.25 * checks, 0.4 + 0.2 * checks], -1) * (0.7 + 0.3 * v[..., None] / height)
+    inside = ((u - width / 2) / (width / 6)) ** 2 + ((v - height / 2) / (height / 3)) ** 2 < 1
+    bent = np.roll(rgb, 18, axis=1) * 0.85 + 0.12  # refraction shifts and brightens what lies behind the glass
+    rgb = np.where(inside[..., None], bent, rgb)
+    from ghost.geometry import intrinsics_from_fov
+
+    return Sample(name="demo", rgb=np.clip(rgb, 0, 1).astype(np.float32), K=intrinsics_from_fov(width, height, np.radians(60)))
+
+
+class GhostVizApp:
+    """The server: models, queue, dataset, one ``Tab`` per connected browser tab."""
+
+    def __init__(
+        self,
+        engine: Engine,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        data: str | Path | None = None,
+        session_dir: str | Path = "ghost-viz-sessions",
+        max_points: int = MAX_CLOUD_POINTS,
+        preload: bool = True,
+    ) -> None:
+        self.engine = engine
+        self.queue = ModelQueue()
+        self.dataset = open_dataset(data) if data else None
+        self.frame_names: list[str] = list(self.dataset.names) if self.dataset is not None else []
+        self.session_dir = Path(session_dir)
+        self.session_dir.mkdir(parents=True, exist_ok=True)
+        self.max_points = max_points
+        self.tabs: dict[int, Tab] = {}
+        self._tabs_lock = threading.Lock()
+        self.initial: Initial | None = self._preload() if preload else None
+        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        self.server.gui.configure_theme(control_layout="fixed", control_width="large", show_share_button=False,
+                                        brand_color=(30, 110, 190))
+        self.server.on_client_connect(self._on_connect)
+        self.server.on_client_disconnect(self._on_disconnect)
+
+    @property
+    def port(self) -> int:
+        return self.server.get_port()
+
+    def _preload_sample(self) -> tuple[Sample, str]:
+        for source in (self.dataset, SAMPLES_DIR):
+            if source is None or (isinstance(source, Path) and not source.is_dir()):
+                continue
+            try:
+                dataset = source if not isinstance(source, Path) else open_dataset(source)
+                return dataset[0], f"{dataset.root}"
+            except Exception:  # a broken sample folder must not stop the server
+                log.exception("cannot read a sample from %s", source)
+        return demo_sample(), "a drawn demo frame"
+
+    def _preload(self) -> Initial | None:
+        sample, where = self._preload_sample()
+        sample, notes = fit_for_models(sample)
+        log.info("processing the start-up sample %s from %s", sample.name, where)
+        cache: dict = {}
+        try:
+            result = self.queue.submit(lambda: self.engine.compute(sample, RunOptions(), cache, index=1)).result()
+        except Exception:
+            log.exception("the start-up sample failed; tabs start empty")
+            return None
+        clouds, cloud_notes = build_clouds(result, max_points=self.max_points)
+        return sample, result, cache, clouds, notes + cloud_notes
+
+    def _on_connect(self, client: viser.ClientHandle) -> None:
+        try:
+            tab = Tab(self, client)
+        except Exception:
+            log.exception("cannot set up tab %s", client.client_id)
+            return
+        with self._tabs_lock:
+            self.tabs[client.client_id] = tab
+        log.info("tab %s connected (%d open); recording %s", client.client_id, len(self.tabs), tab.recording.path)
+        try:
+            tab.start(self.initial)
+        except Exception:
+            log.exception("tab %s: showing the start-up sample failed", client.client_id)
+
+    def _on_disconnect(self, client: viser.ClientHandle) -> None:
+        with self._tabs_lock:
+            tab = self.tabs.pop(client.client_id, None)
+        if tab is not None:
+            tab.close()
+            log.info("tab %s closed (%d open)", client.client_id, len(self.tabs))
+
+    def stop(self) -> None:
+        with self._tabs_lock:
+            tabs = list(self.tabs.values())
+            self.tabs.clear()
+        for tab in tabs:
+            tab.close()
+        self.server.stop()
+        self.queue.close()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="ghost-viz", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--host", default="127.0.0.1", help="address to bind (default: loopback only)")
+    parser.add_argument("--port", type=int, default=8080, help="port (viser tries the next ones when it is taken)")
+    parser.add_argument("--weights", default=None, help="GHOST weights directory (default: the embedded GHOST-lite)")
+    parser.add_argument("--depth", default=DEFAULT_DEPTH,
+                        help=f"downstream depth model, NAME or NAME:ARG (default: {DEFAULT_DEPTH}); "
+                             f"registered: {', '.join(available_depth_models())}")
+    parser.add_argument("--data", default=None, help="a dataset folder to pick frames from (any layout open_dataset reads)")
+    parser.add_argument("--session-dir", default="ghost-viz-sessions", help="where each tab's .rrd recording goes")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if args.host not in LOOPBACK:
+        log.warning("binding %s: anyone who can reach it can use this app and its files (viser has no "
+                    "authentication); prefer the default 127.0.0.1 with `ssh -L 8080:127.0.0.1:8080`", args.host)
+    try:
+        engine = Engine.load(args.weights, args.depth)
+    except CheckpointError as error:
+        print(f"ghost-viz: {error}", file=sys.stderr)
+        return 2
+    except (ValueError, FileNotFoundError, ImportError) as error:
+        print(f"ghost-viz: cannot load the depth model {args.depth!r}: {error}\n"
+              f"Pass --depth NAME[:ARG]; registered: {', '.join(available_depth_models())}", file=sys.stderr)
+        return 2
+    try:
+        app = GhostVizApp(engine, host=args.host, port=args.port, data=args.data, session_dir=args.session_dir)
+    except (FileNotFoundError, ValueError) as error:
+        print(f"ghost-viz: {error}", file=sys.stderr)
+        return 2
+    print(f"GHOST-Viz: http://{args.host}:{app.port}/  (recordings in {app.session_dir.resolve()})", flush=True)
+    try:
+        app.server.sleep_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        app.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
