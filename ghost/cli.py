@@ -118,6 +118,12 @@ def build_parser() -> argparse.ArgumentParser:
     add_eval_arguments(evaluate)
     evaluate.set_defaults(handler=cmd_eval)
 
+    from ghost.prepare import add_prepare_arguments, run_prepare_command
+
+    prepare = commands.add_parser("prepare", help="write raw + GHOST images for depth computed elsewhere")
+    add_prepare_arguments(prepare)
+    prepare.set_defaults(handler=run_prepare_command)
+
     from ghost.train.cli import add_train_arguments
 
     add_train_arguments(commands)

@@ -276,8 +276,9 @@ def markdown_table(summary: dict[str, dict[str, float]], model: str, notes: Sequ
 def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
     """The flags of ``ghost eval``."""
     parser.add_argument("--data", type=Path, required=True, help="dataset folder (ClearGrasp, synth-v1, ...)")
-    parser.add_argument("--depth", default="mono-lite", help="depth model spec, e.g. mono-lite or file:DIR")
-    parser.add_argument("--depth-weights", type=Path, help="weights for the depth model, when it takes any")
+    from ghost.downstream.common import add_depth_model_arguments
+
+    add_depth_model_arguments(parser)
     parser.add_argument("--weights", type=Path, help="GHOST weights directory (default: the embedded GHOST-lite)")
     parser.add_argument("--ablate", action="store_true", help="also score the paper's Table 5 configurations")
     parser.add_argument("--align", choices=tuple(ALIGNMENTS), default="scale_shift",
@@ -289,10 +290,10 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
 def run_eval_command(args: argparse.Namespace) -> int:
     """Run ``ghost eval`` from parsed arguments; print the table; 0 on success, 2 on a setup error."""
     from ghost.downstream import get_depth_model
+    from ghost.downstream.common import depth_model_options
 
     try:
-        options = {"weights": args.depth_weights} if getattr(args, "depth_weights", None) else {}
-        depth_model = get_depth_model(args.depth, **options)
+        depth_model = get_depth_model(args.depth, **depth_model_options(args))
         from ghost.pipeline import GhostPipeline
 
         weights = args.weights

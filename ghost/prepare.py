@@ -74,6 +74,8 @@ def prepare(
     *,
     weights: str | Path | None = None,
     pipeline: Any = None,
+    dinov3: str | Path | None = None,
+    bf16: bool = False,
     ablate: bool = False,
     limit: int | None = None,
     progress: bool = True,
@@ -84,6 +86,7 @@ def prepare(
         data: a dataset folder (anything ``open_dataset`` reads).
         weights: GHOST weights directory; default the embedded GHOST-lite. Ignored with ``pipeline``.
         pipeline: a ready ``GhostPipeline`` (or a callable with its signature).
+        dinov3, bf16: as for ``GhostPipeline.from_pretrained`` (a local DINOv3 folder; bf16 autocast).
         ablate: also write the Table 5 composites, which ``ghost eval --ablate`` asks for.
         limit: only the first N frames (``ghost eval --limit N`` scores the same ones).
 
@@ -102,7 +105,7 @@ def prepare(
         from ghost.pipeline import GhostPipeline
 
         weights = Path(weights) if weights is not None else default_weights_dir()
-        pipeline = GhostPipeline.from_pretrained(weights)
+        pipeline = GhostPipeline.from_pretrained(weights, dinov3=dinov3, bf16=bf16)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -117,6 +120,9 @@ def prepare(
             images["opaque"] = sample.opaque_rgb
         for variant, image in images.items():
             _write_rgb(image_path(out, sample.name, variant), image)
+            # Depth left from an earlier run answers another image now: remove it rather than score it.
+            for suffix in DEPTH_SUFFIXES:
+                (out / f"{depth_stem(sample.name, variant)}{suffix}").unlink(missing_ok=True)
         _write_mask(out / sample.name / MASK_NAME, layers.mask)
         h, w = sample.rgb.shape[:2]
         entries.append(
@@ -141,7 +147,7 @@ def prepare(
         "how_to": (
             "For each frame and each key of 'images', predict depth from that image and write it to "
             "'<depth stem>.npy' (float32 (H, W), 0/inf/NaN = invalid), '.exr' or '.png' (uint16 millimetres) "
-            "beside it; write model.json {\"name\": ..., \"metric\": true|false} at the top; then run "
+            'beside it; write model.json {"name": ..., "metric": true|false} at the top; then run '
             "ghost eval --depth file:<this folder>."
         ),
         "frames": entries,
@@ -213,6 +219,8 @@ def add_prepare_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", type=Path, required=True, help="dataset folder (ClearGrasp, synth-v1, a folder of images)")
     parser.add_argument("--out", type=Path, required=True, help="output folder: <frame>/<variant>.rgb.png + manifest.json")
     parser.add_argument("--weights", type=Path, help="GHOST weights directory (default: the embedded GHOST-lite)")
+    parser.add_argument("--dinov3", type=Path, help="local DINOv3 folder (full-size weights only)")
+    parser.add_argument("--bf16", action="store_true", help="bf16 autocast (fast on CPUs with AMX)")
     parser.add_argument("--ablate", action="store_true", help="also write the Table 5 composites (for ghost eval --ablate)")
     parser.add_argument("--limit", type=int, help="only the first N frames")
 
@@ -220,7 +228,9 @@ def add_prepare_arguments(parser: argparse.ArgumentParser) -> None:
 def run_prepare_command(args: argparse.Namespace) -> int:
     """Run ``ghost prepare`` from parsed arguments; 0 on success, 2 on a setup error."""
     try:
-        manifest = prepare(args.data, args.out, weights=args.weights, ablate=args.ablate, limit=args.limit)
+        manifest = prepare(
+            args.data, args.out, weights=args.weights, dinov3=args.dinov3, bf16=args.bf16, ablate=args.ablate, limit=args.limit
+        )
     except (FileNotFoundError, ValueError) as error:
         print(f"ghost prepare: {error}", file=sys.stderr)
         return 2

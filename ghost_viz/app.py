@@ -76,8 +76,8 @@ class GhostVizApp:
         self._tabs_lock = threading.Lock()
         self.initial: Initial | None = self._preload() if preload else None
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
-        self.server.gui.configure_theme(control_layout="fixed", control_width="large", show_share_button=False,
-                                        brand_color=(30, 110, 190))
+        self.server.gui.configure_theme(control_width="large", show_share_button=False, brand_color=(30, 110, 190))
+        self.server.gui.main_panel.dock_right()
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)
 

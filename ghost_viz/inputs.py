@@ -120,6 +120,8 @@ def _decode_raster(data: bytes, kind: Kind, name: str) -> np.ndarray:
             image.load()  # raises on truncated or corrupt data (LOAD_TRUNCATED_IMAGES stays off)
         except UploadError:
             raise
+        except (Image.DecompressionBombError, Image.DecompressionBombWarning) as error:
+            raise UploadError(f"{name} declares too many pixels; the limit is {MAX_DECODE_PIXELS / 1e6:.0f} MP") from error
         except (OSError, SyntaxError, ValueError, Image.DecompressionBombError, Image.DecompressionBombWarning) as error:
             raise UploadError(f"{name} is not a readable {kind.upper()} image: {error}") from error
     if kind == "png":

@@ -64,7 +64,7 @@ def build_clouds(result: RunResult, *, max_points: int = MAX_CLOUD_POINTS) -> tu
     layers, K, gt = result.layers, result.K, result.gt_depth
     h, w = layers.input_size
     stride = grid_stride((h, w), max_points)
-    notes = [] if stride == 1 else [f"clouds thinned to every {stride}th pixel (at most {max_points:,} points each)"]
+    notes = [] if stride == 1 else [f"clouds thinned to one pixel in {stride}x{stride} (at most {max_points:,} points each)"]
     grid = np.s_[::stride, ::stride]
     images = {"raw": layers.rgb, "ghost": layers.composite, "gt": result.sample.opaque_rgb if result.sample.opaque_rgb is not None else layers.rgb}
     maps = {name: result.depths[name].depth for name in ("raw", "ghost")}
@@ -90,7 +90,7 @@ def build_clouds(result: RunResult, *, max_points: int = MAX_CLOUD_POINTS) -> tu
         clouds[name] = Cloud(
             name=name,
             points=np.ascontiguousarray(points[valid], np.float32),
-            rgb=to_uint8(images[name][grid][valid]),
+            rgb=to_uint8(images[name][grid])[valid],
             mask=mask[grid][valid],
             error=error,
             confidence=confidence,
@@ -169,6 +169,15 @@ def draw_clouds(scene, clouds: dict[str, Cloud], view: ViewSettings) -> tuple[di
         scene.add_label(f"/clouds/{name}/label", CLOUD_TITLES[name], position=(0.0, -0.12 * float(depth), 0.0))
         drawn[name] = int(len(points))
     return frames, drawn
+
+
+def auto_spacing(clouds: dict[str, Cloud]) -> float:
+    """Distance between the clouds' cameras that keeps the clouds apart: 1.1 x the raw cloud's width."""
+    cloud = clouds.get("raw") or next(iter(clouds.values()), None)
+    if cloud is None or len(cloud.points) < 2:
+        return 0.6
+    lo, hi = np.percentile(cloud.points[:, 0], [1, 99])
+    return float(round(max(1.1 * (hi - lo), 0.05), 2))
 
 
 def scene_centre(clouds: dict[str, Cloud]) -> float:

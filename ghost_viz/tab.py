@@ -8,6 +8,7 @@ reads the tab's latest input and switches when it starts, so dragging a slider q
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import logging
 import math
@@ -37,7 +38,7 @@ from ghost_viz.inputs import (
 )
 from ghost_viz.panels import Panels, gui_pictures, make_panels, metrics_markdown
 from ghost_viz.rerun_log import TabRecording, recording_path
-from ghost_viz.scene import Cloud, build_clouds, draw_clouds, scene_centre
+from ghost_viz.scene import Cloud, auto_spacing, build_clouds, draw_clouds, scene_centre
 from ghost_viz.state import CLOUD_TITLES, CLOUDS, RunOptions, RunResult, TabState
 from ghost_viz.worker import QueueFull
 
@@ -71,6 +72,7 @@ class Tab:
         self._draw_lock = threading.Lock()
         self._redraw_wanted = False
         self._camera_set = False
+        self._auto_spacing = True  # until the user moves the distance slider
         client.scene.set_up_direction("-y")  # the OpenCV camera frame: y points down
         self._wire()
         self._watch_upload_sizes()
@@ -289,6 +291,8 @@ class Tab:
             else:
                 cloud_notes = []
             self.clouds = clouds
+            if self._auto_spacing:
+                self.state.view.spacing = auto_spacing(clouds)
             self.frames, drawn = draw_clouds(self.client.scene, clouds, self.state.view)
             self.client.flush()
             timings["clouds"] = time.perf_counter() - start
@@ -297,6 +301,8 @@ class Tab:
                 self.reset_camera()
         start = time.perf_counter()
         self._update_panels(result, cloud_notes, drawn)
+        if self._auto_spacing:
+            self.panels.view.spacing.value = min(self.state.view.spacing, self.panels.view.spacing.max)
         timings["panels"] = time.perf_counter() - start
         start = time.perf_counter()
         self.recording.log_run(result, clouds)
@@ -346,13 +352,19 @@ class Tab:
 
     def on_view(self, event: viser.GuiEvent) -> None:
         p, v = self.panels.view, self.state.view
+        before = dataclasses.replace(v, show=dict(v.show))
         v.point_size = float(p.point_size.value) / 1000.0
         v.color_by = p.color_by.value
         v.mask_only = bool(p.mask_only.value)
         v.min_confidence = float(p.min_confidence.value)
-        v.spacing = float(p.spacing.value)
+        if event.client is not None and abs(float(p.spacing.value) - v.spacing) > 1e-6:
+            self._auto_spacing = False  # the person chose a distance: keep it across runs
+        if not self._auto_spacing:
+            v.spacing = float(p.spacing.value)
         v.frustums = bool(p.frustums.value)
         v.show = {name: bool(box.value) for name, box in p.show.items()}
+        if v == before:
+            return  # our own slider update, or no change
         if v.color_by == "depth error" and not any(c.error is not None for c in self.clouds.values()):
             self.notify("No ground truth", "Depth error needs a ground-truth depth map: colouring by RGB.", seconds=5)
         self.redraw()
@@ -378,7 +390,7 @@ class Tab:
         spread = self.state.view.spacing * max(len(self.clouds) - 1, 0)
         camera = self.client.camera
         camera.up_direction = (0.0, -1.0, 0.0)
-        camera.position = (0.0, -0.35 * z, -0.6 * z - 0.7 * spread)
+        camera.position = (0.0, -0.6 * z - 0.3 * spread, -0.4 * z - 0.9 * spread)
         camera.look_at = (0.0, 0.0, z)
         self._camera_set = True
 

@@ -137,15 +137,13 @@ def postprocess(
 
 def build_network(variant: str) -> Any:
     """The network of a variant, from the package's YAML preset, with random weights."""
-    import_package("depth_anything_3.cfg", model="Depth Anything 3", install=INSTALL)
-    from depth_anything_3.cfg import create_object, load_config
-    from depth_anything_3.registry import MODEL_REGISTRY
-
-    if variant not in MODEL_REGISTRY:
-        raise ValueError(f"depth_anything_3 has no preset {variant!r}; it has {', '.join(MODEL_REGISTRY)}")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # omegaconf's deprecation notice at import
-        return create_object(load_config(MODEL_REGISTRY[variant]))
+        cfg = import_package("depth_anything_3.cfg", model="Depth Anything 3", install=INSTALL)
+        registry = import_package("depth_anything_3.registry", model="Depth Anything 3", install=INSTALL)
+        if variant not in registry.MODEL_REGISTRY:
+            raise ValueError(f"depth_anything_3 has no preset {variant!r}; it has {', '.join(registry.MODEL_REGISTRY)}")
+        return cfg.create_object(cfg.load_config(registry.MODEL_REGISTRY[variant]))
 
 
 def load_network(path: Path, variant: str | None) -> tuple[Any, str]:
@@ -191,7 +189,6 @@ class DA3Depth:
         device: str | None = "auto",
     ) -> None:
         path = find_weights(weights, model="Depth Anything 3", names=("config.json/", "model.safetensors"), get=WEIGHTS_SOURCE)
-        import_package("depth_anything_3", model="Depth Anything 3", install=INSTALL)
         self.device = select_device(device)
         network, self.variant = load_network(path, variant)
         self.network = network.to(self.device)

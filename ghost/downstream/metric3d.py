@@ -41,7 +41,9 @@ from ghost.downstream.common import (
     to_chw,
 )
 
-INSTALL = "git clone https://github.com/YvanYin/Metric3D && pip install mmengine timm, then pass --depth-option repo=PATH_TO_CLONE"
+INSTALL = (
+    "git clone https://github.com/YvanYin/Metric3D && pip install mmengine timm, then pass --depth-option repo=PATH_TO_CLONE"
+)
 WEIGHTS_SOURCE = "the Hugging Face repo JUGGHM/Metric3D (e.g. metric_depth_vit_small_800k.pth)"
 MEAN = np.array([123.675, 116.28, 103.53], dtype=np.float32)
 STD = np.array([58.395, 57.12, 57.375], dtype=np.float32)
@@ -168,7 +170,9 @@ class Metric3DDepth:
                 f"Metric3D {self.variant} runs only on CUDA (its RAFT decoder allocates on 'cuda'); "
                 "run it on a GPU machine and read its maps back with --depth file:DIR (docs/DOWNSTREAM.md, Round trip)"
             )
-        self.model = load_model(Path(repo).expanduser(), self.variant, self.path, trust_checkpoint=bool(trust_checkpoint)).to(self.device)
+        self.model = load_model(Path(repo).expanduser(), self.variant, self.path, trust_checkpoint=bool(trust_checkpoint)).to(
+            self.device
+        )
 
     def run(self, inputs: dict[str, Any]) -> dict[str, np.ndarray]:
         import torch
@@ -192,4 +196,4 @@ def _pth_names(weights: str | Path | None) -> tuple[str, ...]:
     """Inside a folder, accept the single .pth it holds."""
     if weights is None or not Path(weights).is_dir():
         return ()
-    return tuple(sorted(p.name for p in Path(weights).glob("*.pth")))[:1]
+    return tuple(sorted(p.name for p in Path(weights).glob("*.pth")))[:1] or ("*.pth",)

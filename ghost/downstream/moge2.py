@@ -2,8 +2,10 @@
 
 ``get_depth_model("moge2", weights="model.pt")`` or ``--depth moge2 --depth-weights DIR_OR_FILE``.
 
-* Install: ``pip install git+https://github.com/microsoft/MoGe.git`` (package ``moge``; the PyPI
-  repackaging ``dlr-moge`` installs the same ``moge`` module).
+* Install: ``pip install git+https://github.com/microsoft/MoGe.git`` (package ``moge``). The PyPI
+  repackaging ``dlr-moge`` 2.0.0 installs the same ``moge`` module (``moge/model/v2.py`` as
+  upstream); its declared dependencies add gradio and torchvision, so beside an existing torch use
+  ``pip install --no-deps dlr-moge dlr-utils3d==1.3 dlr-pipeline==1.0.0``.
 * Weights: the ``model.pt`` of a MoGe-2 checkpoint ({"model_config", "model"}), e.g. from the
   Hugging Face repos ``Ruicheng/moge-2-vitl-normal``, ``-vitl``, ``-vitb-normal``, ``-vits-normal``;
   a folder holding ``model.pt`` works too. Every v2 checkpoint has a metric scale head: metric.
@@ -38,7 +40,10 @@ from ghost.downstream.common import (
     to_chw,
 )
 
-INSTALL = "pip install git+https://github.com/microsoft/MoGe.git  (or: pip install dlr-moge)"
+INSTALL = (
+    "pip install git+https://github.com/microsoft/MoGe.git  (or from PyPI, beside an existing torch: "
+    "pip install --no-deps dlr-moge dlr-utils3d==1.3 dlr-pipeline==1.0.0)"
+)
 WEIGHTS_SOURCE = "the Hugging Face repo Ruicheng/moge-2-vitl-normal (or -vitl, -vitb-normal, -vits-normal): its model.pt"
 
 

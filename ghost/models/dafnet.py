@@ -3,7 +3,8 @@
 The paper's architecture, as built here:
 
 * the frozen DINOv3 branch is *not* run here: its features arrive as :class:`DinoFeatures`, computed
-  once per image by the pipeline and shared with TransDINO and GeoSemTransNet;
+  once per image by the pipeline (without gradients: freezing is the caller's business) and shared
+  with TransDINO and GeoSemTransNet;
 * :class:`MMSA`, the Multi-Modal Spatial Adapter, a hierarchical CNN over the 6-channel
   ``X_in = [RGB, mask, alpha, foreground]`` giving ``C_1..C_4`` at strides 2, 4, 8, 16, so that ``C_4``
   lies on the DINO patch grid ("aligning spatially with the DINO features at the bottleneck");
@@ -21,9 +22,10 @@ Choices where the paper is silent (all of them config fields):
   upsampling. Using several depths follows the paper's contribution list: deep DINO features for
   structure, shallower ones for local refraction cues.
 * Full resolution is reached by a sub-pixel step: ``X_in``'s 2x2 pixel blocks (a 2x2 stride-2 conv,
-  i.e. a 1x1 conv after pixel unshuffle) join ``F_1`` at stride 2, and each head, one 3x3 conv, predicts the 4 pixels of its
-  block (pixel shuffle). Mask and alpha edges so reach the heads pixel-aligned (the MMSA's purpose,
-  Sec. 3.4) while no convolution runs at full size, which on a CPU costs more than all the rest.
+  i.e. a 1x1 conv after pixel unshuffle) join ``F_1`` at stride 2, and each head, one 3x3 conv,
+  predicts the 4 pixels of its block (pixel shuffle). Mask and alpha edges so reach the heads
+  pixel-aligned (the MMSA's purpose, Sec. 3.4) while no convolution runs at full size, which on a
+  CPU cost more than all the rest of the network together.
 * ``separable=True`` (lite) uses depthwise-separable convolutions everywhere past the stems so the
   network fits the CPU budget; ``False`` (full) uses plain 3x3 convs (ResNet basic blocks in MMSA).
 * Normalisation is BatchNorm (deterministic in eval mode, fusable at export); activations are ReLU.
@@ -66,8 +68,9 @@ class DAFNetConfig:
 
     @classmethod
     def preset(cls, size: Literal["lite", "full"], dino_dim: int | None = None) -> DAFNetConfig:
-        """``lite``: CPU-sized, for the LiteBackbone (dim 64). ``full``: ResNet-18-like MMSA widths
-        with DINOv3 ViT-S/16 (dim 384); the paper gives no widths, these follow its TransDINO encoder."""
+        """``lite``: CPU-sized, for the LiteBackbone (dim 64). ``full``: for DINOv3 ViT-S/16 (dim 384);
+        the paper gives no DAF-Net widths, so MMSA takes the widths of the ResNet-34 it uses in
+        TransDINO (64..512) with ResNet-18 depths."""
         if size == "lite":
             return cls(dino_dim=64 if dino_dim is None else dino_dim)
         if size == "full":
@@ -278,14 +281,14 @@ class DAFNet(nn.Module):
         h, w = rgb.shape[-2:]
         if h % PATCH_SIZE or w % PATCH_SIZE:
             raise ValueError(f"DAF-Net needs H and W divisible by {PATCH_SIZE}; got {h}x{w}")
-        x_in = torch.cat([rgb, mask, alpha, foreground], dim=1)
-        c = self.mmsa(x_in)
         n = self.config.dino_layers
         if len(dino.layers) < n or dino.dim != self.config.dino_dim:
             raise ValueError(
                 f"DAF-Net expects >= {n} DINO layers of dim {self.config.dino_dim}; "
                 f"got {len(dino.layers)} of dim {dino.dim}"
             )
+        x_in = torch.cat([rgb, mask, alpha, foreground], dim=1)
+        c = self.mmsa(x_in)
         f = self.dino_proj(dino.layers[-n:])
         if f.shape[-2:] != c[3].shape[-2:]:
             raise ValueError(f"DINO grid {tuple(f.shape[-2:])} does not match C_4 {tuple(c[3].shape[-2:])}")

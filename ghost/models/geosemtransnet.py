@@ -30,8 +30,9 @@ Choices where the paper is silent (config fields where they are sizes or modes):
   fraction and a mean normal; ``"nearest"`` and ``"bilinear"`` are the alternatives.
 * "Fusion" is a concatenation of the upsampled decoder features with ``E_tex``'s skip at the same
   stride, then a 1x1 conv to the next stage's width. The last skip is ``I_src`` itself, as 2x2 pixel
-  blocks at stride 2 (a 2x2 stride-2 conv: pixel unshuffle then 1x1), so every input pixel reaches the head, which predicts each
-  block's 4 output pixels: background can be copied exactly without a full-resolution conv.
+  blocks at stride 2 (a 2x2 stride-2 conv: pixel unshuffle then 1x1), so every input pixel reaches
+  the head, which predicts each block's 4 output pixels (pixel shuffle): background can be copied
+  exactly without a full-resolution conv, which on a CPU would cost more than the rest together.
 * ``P`` is resized once per decoder stage (a pyramid, finest first) and shared by the two SPADEs of
   that stage's block; a :class:`SPADE` used alone resizes ``P`` itself.
 * ``separable=True`` (lite) uses depthwise-separable 3x3 convs inside the residual blocks; LeakyReLU
@@ -71,8 +72,9 @@ class GeoSemTransNetConfig:
 
     @classmethod
     def preset(cls, size: Literal["lite", "full"], dino_dim: int | None = None) -> GeoSemTransNetConfig:
-        """``lite``: CPU-sized, for the LiteBackbone (dim 64). ``full``: ResNet-18-like encoder widths,
-        SPADE's usual 128-wide shared activation, DINOv3 ViT-S/16 (dim 384); the paper gives no widths."""
+        """``lite``: CPU-sized, for the LiteBackbone (dim 64). ``full``: for DINOv3 ViT-S/16 (dim 384);
+        the paper gives no widths, so ``E_tex`` takes ResNet widths (64..512) and SPADE the 128-wide
+        shared activation of the SPADE paper."""
         if size == "lite":
             return cls(dino_dim=64 if dino_dim is None else dino_dim)
         if size == "full":
@@ -270,9 +272,7 @@ class GeoSemTransNet(nn.Module):
         skips = (enc[2], enc[1], enc[0], SRC_CHANNELS)
         outs = (*dec[1:], config.head_width)
         strides = (1, 1, 1, 2)
-        self.fusion = nn.ModuleList(
-            _Fusion(c, s, o, skip_stride=k) for c, s, o, k in zip(dec, skips, outs, strides)
-        )
+        self.fusion = nn.ModuleList(_Fusion(c, s, o, skip_stride=k) for c, s, o, k in zip(dec, skips, outs, strides))
         self.head = nn.Conv2d(config.head_width, 3 * 4, 3, padding=1)
 
     def forward(

@@ -61,16 +61,33 @@ def add_train_arguments(subparsers: argparse._SubParsersAction) -> None:
             p.add_argument("--transdecomp-run", type=Path, help="a trained transdecomp run folder (alpha and F inputs)")
             p.add_argument("--dafnet-run", type=Path, help="a trained dafnet run folder (normals, for --inputs predicted)")
             p.add_argument("--init", type=Path, help="start from this run folder's weights (fine-tuning)")
+        if stage == "transdino":
+            p.add_argument("--bce-weight", type=float, default=0.0,
+                           help="weight of an extra binary cross-entropy term (0 = the paper's Dice + IoU)")
         if stage == "geosemtransnet":
             p.add_argument("--opaque-weight", type=float, default=0.0,
                            help="weight of the extra L1 term towards opaque-rgb-imgs (0 = the paper's objective)")
         p.set_defaults(handler=cmd_train)
+    exp = stages.add_parser("export", help="write a run's stage weights from its latest checkpoint (e.g. an interrupted run)")
+    exp.add_argument("stage", choices=STAGES)
+    exp.add_argument("--run", type=Path, required=True, help="the run folder (holding checkpoint/)")
+    exp.set_defaults(handler=cmd_export)
     asm = stages.add_parser("assemble", help="build a GHOST weights directory from per-stage run folders")
     for stage in STAGES[:4]:
         asm.add_argument(f"--{stage}", type=Path, required=True, help=f"the {stage} run folder")
     asm.add_argument("--out", type=Path, required=True)
     asm.add_argument("--fp16", action="store_true", help="store the weights as float16")
     asm.set_defaults(handler=cmd_assemble)
+    ev = stages.add_parser("eval", help="`ghost eval` with the networks run at the manifest's model_size")
+    ev.add_argument("--weights", type=Path, help="GHOST weights directory (default: the embedded GHOST-lite)")
+    ev.add_argument("--data", type=Path, required=True)
+    ev.add_argument("--depth", default="mono-lite")
+    ev.add_argument("--depth-weights", type=Path)
+    ev.add_argument("--ablate", action="store_true")
+    ev.add_argument("--limit", type=int)
+    ev.add_argument("--threads", type=int)
+    ev.add_argument("--out", type=Path, required=True)
+    ev.set_defaults(handler=cmd_eval)
 
 
 def _load_caches(paths: list[Path], size: tuple[int, int], cache: Path):
@@ -161,4 +178,71 @@ def cmd_assemble(args: argparse.Namespace) -> int:
     root = assemble({s: getattr(args, s) for s in STAGES[:4]}, args.out, fp16=args.fp16)
     print(f"wrote {root}")
     print(json.dumps(json.loads((root / "manifest.json").read_text())["provenance"], indent=2))
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    """Like `ghost eval`, but the pipeline runs at the resolution the lite stages were trained at."""
+    import torch
+
+    from ghost.checkpoint import default_weights_dir, load_stages
+    from ghost.downstream import get_depth_model
+    from ghost.evaluate import evaluate
+    from ghost.pipeline import MODEL_SIZE, GhostPipeline
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    backbone, networks, manifest = load_stages(args.weights or default_weights_dir())
+    size = tuple(manifest.get("model_size", MODEL_SIZE))
+    pipeline = GhostPipeline(backbone, networks, model_size=size, trained=manifest["provenance"].get("trained", False),
+                             manifest=manifest)
+    options = {"weights": args.depth_weights} if args.depth_weights else {}
+    depth_model = get_depth_model(args.depth, **options)
+    evaluate(args.data, depth_model, pipeline, args.out, ablate=args.ablate, limit=args.limit)
+    print((args.out / "summary.md").read_text())
+    stages_path = args.out / "stages.json"
+    if stages_path.is_file():
+        print(stages_path.read_text())
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    """Export OUT/checkpoint as if the run had ended there (its provenance says so)."""
+    from safetensors.torch import load_file
+
+    from ghost.train.stages import BackboneSpec, save_run_stage
+
+    folder = args.run / "checkpoint"
+    scalars = json.loads((folder / "state.json").read_text())
+    tensors = load_file(str(folder / "state.safetensors"))
+    names = sorted({k.split(".")[1] for k in tensors if k.startswith("model.")})
+    for name in names:
+        prefix = f"model.{name}."
+        state = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
+        if name == "backbone":
+            from ghost.backbones import LiteBackbone
+
+            widths = tuple(state[f"stages.{i}.0.0.weight"].shape[0] for i in range(len({k.split('.')[1] for k in state if k.startswith('stages.')})))
+            module = LiteBackbone(dim=state["heads.0.weight"].shape[0], widths=widths)
+            config = BackboneSpec(module.dim, widths)
+        elif name == "mono":
+            from ghost.downstream.mono import MonoLite, MonoLiteConfig, save_mono
+
+            module = MonoLite(MonoLiteConfig(input_width=scalars.get("resolution", [96, 128])[1]))
+            module.load_state_dict(state)
+            save_mono(args.run / "mono-lite", module, {"trained": True, "steps": scalars["step"], "wall_time_s": scalars["wall_time_s"],
+                                                       "seed": scalars["config"]["seed"], "note": "exported from a checkpoint"})
+            continue
+        else:
+            from ghost.models.registry import build_network, preset_config
+            from ghost.checkpoint import LITE_BACKBONE_DIM
+
+            module = build_network(name, preset_config(name, "lite", LITE_BACKBONE_DIM))
+            config = module.config
+        module.load_state_dict(state)
+        provenance = {"trained": True, "stage": args.stage, "steps": scalars["step"], "wall_time_s": round(scalars["wall_time_s"], 1),
+                      "seed": scalars["config"]["seed"], "epochs": scalars["config"]["epochs"],
+                      "note": f"exported from {folder} at step {scalars['step']}"}
+        save_run_stage(args.run, name, module, provenance, config)
+        print(f"wrote {args.run / (name + '.safetensors')} (step {scalars['step']})")
     return 0

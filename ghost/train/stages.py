@@ -123,22 +123,46 @@ class StageTask:
 
 class TransDINOTask(StageTask):
     """The lite backbone and TransDINO trained together (Dice + IoU, Eq. 4): the backbone learns the
-    semantics DINOv3 would bring, then stays frozen for the later stages."""
+    semantics DINOv3 would bring, then stays frozen for the later stages. Given a trained backbone
+    (``--backbone RUN``) only TransDINO trains, on top of the frozen one (a second phase).
+
+    ``bce_weight`` > 0 adds a pixel-wise binary cross-entropy term (not in the paper): from scratch,
+    without DINOv3's features, Dice + IoU alone converge slowly.
+    """
 
     stage = "transdino"
 
-    def __init__(self, *args, **kwargs) -> None:
+    def __init__(self, *args, bce_weight: float = 0.0, **kwargs) -> None:
         super().__init__(*args, **kwargs)
-        backbone = self.upstream.get("backbone") or LiteBackbone(dim=LITE_BACKBONE_DIM)
-        self.backbone = backbone.train().requires_grad_(True)
+        self.frozen_backbone = "backbone" in self.upstream
+        if self.frozen_backbone:
+            self.backbone = self.upstream["backbone"]
+        else:
+            self.backbone = LiteBackbone(dim=LITE_BACKBONE_DIM).train()
         self.net = build_network("transdino", preset_config("transdino", self.net_size, self.backbone.dim))
-        self.trainable = {"backbone": self.backbone, "transdino": self.net}
+        self.trainable = {"transdino": self.net} if self.frozen_backbone else {"backbone": self.backbone, "transdino": self.net}
+        self.bce_weight = bce_weight
+
+    def _features(self, rgb):
+        if self.frozen_backbone:
+            with torch.no_grad():
+                return self.backbone(rgb)
+        return self.backbone(rgb)
 
     def loss(self, indices, generator):
         b = self.batch(indices, generator)
-        logits = self.net(b["rgb"], self.backbone(b["rgb"]))
+        logits = self.net(b["rgb"], self._features(b["rgb"]))
         total, terms = losses.transdino_loss(logits, b["mask"])
+        if self.bce_weight > 0:
+            terms["bce"] = F.binary_cross_entropy_with_logits(logits.float(), b["mask"])
+            total = total + self.bce_weight * terms["bce"]
         return total, {k: float(v.detach()) for k, v in terms.items()}
+
+    def export(self, out: Path, provenance: dict) -> None:
+        super().export(out, provenance)
+        if self.frozen_backbone:
+            save_run_stage(out, "backbone", self.backbone, {**provenance, "note": "frozen, from the first TransDINO phase"},
+                           BackboneSpec(self.backbone.dim, tuple(self.backbone.widths)))
 
     def validate(self) -> dict[str, float]:
         ious, fg = [], []
@@ -282,7 +306,7 @@ class GeoSemTransNetTask(StageTask):
 TASKS = {"transdino": TransDINOTask, "transdecomp": TransDecompTask, "dafnet": DAFNetTask, "geosemtransnet": GeoSemTransNetTask}
 # What each stage needs from earlier runs, with ground-truth inputs and with predicted ones.
 NEEDS = {
-    "transdino": ((), ()),
+    "transdino": ((), ("backbone",)),
     "transdecomp": ((), ("backbone", "transdino")),
     "dafnet": (("backbone", "transdecomp"), ("backbone", "transdino", "transdecomp")),
     "geosemtransnet": (("backbone", "transdecomp"), ("backbone", "transdino", "transdecomp", "dafnet")),
@@ -293,6 +317,8 @@ def make_task(args, train_cache, val_cache) -> StageTask:
     runs = {"backbone": args.backbone, "transdino": args.backbone,
             "transdecomp": args.transdecomp_run, "dafnet": args.dafnet_run}
     need = NEEDS[args.stage][1 if args.inputs == "predicted" else 0]
+    if args.stage == "transdino":
+        need = ("backbone",) if args.backbone else ()
     upstream = {}
     for name in need:
         run = runs[name]
@@ -303,10 +329,14 @@ def make_task(args, train_cache, val_cache) -> StageTask:
     kwargs = dict(upstream=upstream, inputs=args.inputs, val_limit=args.val_limit, net_size=args.size)
     if args.stage == "geosemtransnet":
         kwargs["opaque_weight"] = args.opaque_weight
+    if args.stage == "transdino":
+        kwargs["bce_weight"] = args.bce_weight
     task = TASKS[args.stage](train_cache, val_cache, args.resolution, **kwargs)
     if args.init is not None:
         for name, module in task.trainable.items():
             load_module(module, args.init / f"{name}.safetensors")
+        if args.stage == "transdino" and not task.frozen_backbone and (args.init / "backbone.safetensors").is_file():
+            load_module(task.backbone, args.init / "backbone.safetensors")
     return task
 
 

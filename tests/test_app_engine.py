@@ -1,0 +1,193 @@
+"""One run (ghost_viz.engine), the clouds it becomes (scene), its exports and its rerun recording."""
+
+from __future__ import annotations
+
+import io
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ghost import geometry
+from ghost.data import Sample
+from ghost.downstream import DepthPrediction
+from ghost_viz import export, scene
+from ghost_viz.engine import Engine
+from ghost_viz.rerun_log import TabRecording
+from ghost_viz.state import RunOptions, ViewSettings
+from ghost_viz.testing import random_engine
+
+H, W = 96, 128
+
+
+class CountingDepth:
+    """A depth model that counts its calls: depth = 1 + 0.2 * brightness (optionally relative, with K)."""
+
+    name = "counting"
+
+    def __init__(self, *, metric: bool = True, K: np.ndarray | None = None) -> None:
+        self.calls: list[tuple[str, bool]] = []
+        self.metric, self.K = metric, K
+
+    def predict(self, rgb, *, K=None, key=None):
+        self.calls.append((key, K is not None))
+        depth = (1.0 + 0.2 * rgb.mean(axis=2)).astype(np.float32)
+        if not self.metric:
+            depth = 3.0 * depth + 2.0
+        return DepthPrediction(depth=depth, K=self.K, confidence=rgb.mean(axis=2).astype(np.float32), metric=self.metric)
+
+
+@pytest.fixture(scope="module")
+def pipeline(tmp_path_factory):
+    return random_engine(tmp_path_factory.mktemp("weights")).pipeline
+
+
+def _sample(*, truth: bool) -> Sample:
+    rng = np.random.default_rng(1)
+    rgb = rng.random((H, W, 3), dtype=np.float32)
+    K = geometry.intrinsics_matrix(100.0, 100.0, (W - 1) / 2, (H - 1) / 2)
+    if not truth:
+        return Sample(name="plain", rgb=rgb)
+    mask = np.zeros((H, W), bool)
+    mask[30:60, 40:90] = True
+    depth = (1.0 + 0.2 * rgb.mean(axis=2)).astype(np.float32)
+    depth[mask] += 0.1  # the glass surface sits in front of what the photo shows
+    return Sample(name="truth", rgb=rgb, mask=mask, depth=depth, K=K, normals=geometry.normals_from_depth(depth, K))
+
+
+def test_a_run_with_ground_truth_has_layers_depths_and_metrics(pipeline):
+    model = CountingDepth()
+    engine = Engine(pipeline, model)
+    stages = []
+    result = engine.compute(_sample(truth=True), RunOptions(), {}, index=1, progress=lambda s, d: stages.append(s))
+    assert result.layers.input_size == (H, W)
+    assert result.K_source == "frame" and set(result.depths) == {"raw", "ghost"}
+    assert result.metrics is not None and result.metrics_mask == "ground truth"
+    assert math.isclose(result.metrics["raw"]["rmse"], 0.1, rel_tol=1e-4)  # off by the glass's 0.1 m
+    assert "normal_mean" in result.metrics["ghost"]
+    assert set(result.recomputed) == {"ghost", "depth_raw", "depth_ghost"}
+    assert {"backbone", "transdino", "depth_raw", "depth_ghost", "metrics"} <= set(result.timings)
+    assert stages[0] == "GHOST pipeline" and "Depth (raw)" in stages
+    assert [k for k, _ in model.calls] == ["truth/raw", "truth/ghost"]
+
+
+def test_switches_rerun_only_what_changed(pipeline):
+    model = CountingDepth()
+    engine, cache, sample = Engine(pipeline, model), {}, _sample(truth=True)
+    engine.compute(sample, RunOptions(), cache, index=1)
+    dropped = engine.compute(sample, RunOptions(drop_dafnet=True), cache, index=2)
+    assert dropped.recomputed == ("ghost", "depth_ghost") and dropped.layers.overrides == {"dafnet": "skipped"}
+    given = engine.compute(sample, RunOptions(gt_mask=True, gt_normals=True), cache, index=3)
+    assert given.layers.overrides == {"transdino": "given", "dafnet": "given"}
+    np.testing.assert_array_equal(given.layers.mask, sample.mask)
+    again = engine.compute(sample, RunOptions(gt_mask=True, gt_normals=True), cache, index=4)
+    assert again.recomputed == ()  # nothing changed: every stage from the cache
+    # New ground truth (no new pixels) re-scores without any model call.
+    calls = len(model.calls)
+    deeper = sample.replace(depth=sample.depth + 0.05)
+    rescored = engine.compute(deeper, RunOptions(gt_mask=True, gt_normals=True), cache, index=5)
+    assert rescored.recomputed == () and len(model.calls) == calls
+    assert rescored.metrics["raw"]["rmse"] > again.metrics["raw"]["rmse"]
+
+
+def test_intrinsics_from_the_model_then_the_fov_slider(pipeline):
+    model_K = geometry.intrinsics_matrix(80.0, 80.0, 63.5, 47.5)
+    with_k = Engine(pipeline, CountingDepth(K=model_K))
+    result = with_k.compute(_sample(truth=False), RunOptions(), {}, index=1)
+    assert result.K_source == "model"
+    np.testing.assert_allclose(result.K, model_K)
+    without = CountingDepth()
+    engine = Engine(pipeline, without)
+    result = engine.compute(_sample(truth=False), RunOptions(fov_deg=90.0), {}, index=1)
+    assert result.K_source == "fov" and engine.model_predicts_K is False
+    np.testing.assert_allclose(result.K[0, 0], (W / 2) / math.tan(math.radians(45)))
+    assert without.calls[-1][1], "the depth model must get the K the clouds use"
+    forced = engine.compute(_sample(truth=True), RunOptions(intrinsics="fov", fov_deg=60.0), {}, index=2)
+    assert forced.K_source == "fov"
+
+
+def test_relative_depth_is_aligned_to_the_ground_truth(pipeline):
+    engine = Engine(pipeline, CountingDepth(metric=False))
+    result = engine.compute(_sample(truth=True), RunOptions(), {}, index=1)
+    raw = result.depths["raw"]
+    assert not raw.metric and math.isclose(raw.scale, 1 / 3, rel_tol=0.05)
+    assert result.metrics["raw"]["rmse"] < 0.1
+    plain = engine.compute(_sample(truth=False), RunOptions(), {}, index=2)
+    d = plain.depths["raw"].depth
+    assert math.isclose(float(np.median(d[d > 0])), 1.0, rel_tol=1e-3) and plain.metrics is None
+
+
+def test_clouds_are_capped_styled_and_drawn(pipeline):
+    engine = Engine(pipeline, CountingDepth())
+    result = engine.compute(_sample(truth=True), RunOptions(), {}, index=1)
+    clouds, notes = scene.build_clouds(result, max_points=H * W // 4)
+    assert set(clouds) == {"raw", "ghost", "gt"} and notes
+    assert all(len(c.points) <= H * W // 4 for c in clouds.values())
+    assert clouds["raw"].rgb.shape == (len(clouds["raw"].points), 3) and clouds["raw"].rgb.dtype == np.uint8
+    full, _ = scene.build_clouds(result)
+    assert len(full["raw"].points) == H * W
+    error_max = scene.error_scale(full)
+    assert error_max > 0
+    points, colours = scene.style_cloud(full["raw"], ViewSettings(mask_only=True), error_max=error_max)
+    assert len(points) == result.sample.mask.sum()
+    _, by_error = scene.style_cloud(full["raw"], ViewSettings(color_by="depth error"), error_max=error_max)
+    assert not np.array_equal(by_error, full["raw"].rgb)
+    kept, _ = scene.style_cloud(full["raw"], ViewSettings(min_confidence=50), error_max=error_max)
+    assert abs(len(kept) - H * W / 2) < H * W * 0.05
+    assert scene.grid_stride((720, 1280), 320_000) == 2 and scene.grid_stride((480, 640), 320_000) == 1
+    fov = scene.vertical_fov(result.K, H)
+    assert math.isclose(fov, 2 * math.atan2(H / 2, 100.0))
+
+    import viser
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        frames, drawn = scene.draw_clouds(server.scene, full, ViewSettings(spacing=0.5))
+        assert set(frames) == {"raw", "ghost", "gt"} and drawn["raw"] == H * W
+        assert np.allclose([f.position[0] for f in frames.values()], [-0.5, 0.0, 0.5])
+        del full["gt"]
+        frames, _ = scene.draw_clouds(server.scene, full, ViewSettings(spacing=0.5))
+        assert set(frames) == {"raw", "ghost"}
+    finally:
+        server.stop()
+
+
+def test_exports(pipeline, tmp_path):
+    engine = Engine(pipeline, CountingDepth())
+    result = engine.compute(_sample(truth=True), RunOptions(), {}, index=1)
+    render = np.full((60, 80, 3), 128, np.uint8)
+    figure = export.figure(result, {"raw": render, "ghost": render})
+    assert figure.ndim == 3 and figure.shape[1] > 8 * 100
+    assert export.encode_png(figure)[:8] == b"\x89PNG\r\n\x1a\n"
+    ply = export.cloud_bytes(result, "ghost", "ply")
+    assert ply.startswith(b"ply") and b"element vertex 12288" in ply[:400]
+    assert export.cloud_bytes(result, "gt", "glb")[:4] == b"glTF"
+    with np.load(io.BytesIO(export.layers_npz(result)), allow_pickle=False) as npz:
+        assert {"rgb", "alpha", "normal", "composite", "depth_raw", "depth_ghost", "depth_gt", "K"} <= set(npz.files)
+    assert export.safe_stem("../../etc/passwd") == "passwd"
+    assert export.safe_stem("!!!") == "frame" and len(export.safe_stem("a" * 9000 + ".png")) <= 64
+
+
+def test_recording_holds_every_run_after_each_flush(pipeline, tmp_path):
+    engine = Engine(pipeline, CountingDepth())
+    recording = TabRecording(tmp_path / "tab.rrd", tab_id=1)
+    for index, options in enumerate([RunOptions(), RunOptions(drop_transdecomp=True)], start=1):
+        result = engine.compute(_sample(truth=True), options, {}, index=index)
+        clouds, _ = scene.build_clouds(result)
+        recording.log_run(result, clouds)
+    # Not closed: this is what a killed server leaves behind.
+    printed = _rrd_print(tmp_path / "tab.rrd")
+    for entity in ("/layers/composite", "/world/raw/camera/depth", "/world/ghost/points", "/world/gt/camera",
+                   "/metrics/raw/rmse", "/input/rgb"):
+        assert entity in printed, entity
+    recording.close()
+
+
+def _rrd_print(path: Path) -> str:
+    rerun = Path(sys.executable).with_name("rerun")
+    out = subprocess.run([str(rerun), "rrd", "print", "-v", str(path)], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    return out.stdout

@@ -1,0 +1,168 @@
+"""Tab handlers and app state without a browser (ghost_viz.tab, ghost_viz.app) through a stand-in client."""
+
+from __future__ import annotations
+
+import io
+import threading
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from ghost_viz.app import GhostVizApp, build_parser, demo_sample, main
+from ghost_viz.tab import Tab
+from ghost_viz.testing import FakeClient, random_engine, set_upload
+
+
+def _png(h: int = 60, w: int = 80, seed: int = 0) -> bytes:
+    rng = np.random.default_rng(seed)
+    buffer = io.BytesIO()
+    Image.fromarray(rng.integers(0, 256, (h, w, 3), dtype=np.uint8)).save(buffer, "PNG")
+    return buffer.getvalue()
+
+
+@pytest.fixture(scope="module")
+def app(tmp_path_factory):
+    engine = random_engine(tmp_path_factory.mktemp("weights"))
+    app = GhostVizApp(engine, port=0, session_dir=tmp_path_factory.mktemp("sessions"), preload=False)
+    app.initial = None
+    yield app
+    app.stop()
+
+
+@pytest.fixture
+def tab(app):
+    client = FakeClient(app.server, client_id=len(app.tabs) + 100)
+    tab = Tab(app, client)
+    app.tabs[client.client_id] = tab
+    yield tab
+    app._on_disconnect(client)
+
+
+def _upload(tab: Tab, handle, name: str, data: bytes, handler) -> None:
+    set_upload(handle, name, data)
+    handler(None)
+
+
+def test_photo_upload_runs_and_shows_everything(tab):
+    p = tab.panels
+    _upload(tab, p.input.photo, "glass.png", _png(), tab._guarded(tab.on_photo))
+    result = tab.state.result
+    assert result is not None and result.sample.name == "glass" and result.layers.input_size == (60, 80)
+    assert set(tab.clouds) == {"raw", "ghost"}  # no ground truth yet
+    assert tab.frames["raw"].position[0] < tab.frames["ghost"].position[0]
+    assert {"decode", "backbone", "depth_raw", "depth_ghost", "clouds"} <= set(tab.last_timing)
+    assert tab.last_timing["to_clouds"] > 0
+    assert p.layers.images["composite"].visible and not p.layers.images["depth_gt"].visible
+    assert "No ground truth" in p.metrics.content
+    done = [n for n in tab.client.notifications if n.title.startswith("Done")]
+    assert done and "TransDINO" in done[-1].body and not done[-1].loading
+    assert tab.recording.path.is_file() and tab.recording.path.stat().st_size > 10_000
+
+
+def test_a_broken_upload_is_a_notification_and_the_next_one_works(tab):
+    handler = tab._guarded(tab.on_photo)
+    good = _png()
+    for name, data in [("cut.png", good[: len(good) // 2]), ("zip.png", b"PK\x03\x04" + b"\x00" * 64), ("e.png", b"")]:
+        _upload(tab, tab.panels.input.photo, name, data, handler)
+        assert tab.client.notifications[-1].title == "Upload rejected", name
+        assert tab.client.notifications[-1].color == "red"
+    assert tab.state.result is None
+    _upload(tab, tab.panels.input.photo, "fine.png", good, handler)
+    assert tab.state.result is not None and tab.state.result.sample.name == "fine"
+
+
+def test_ground_truth_uploads_add_metrics_without_rerunning_the_models(tab):
+    p = tab.panels
+    _upload(tab, p.input.photo, "glass.png", _png(), tab._guarded(tab.on_photo))
+    mask = np.zeros((60, 80), np.uint8)
+    mask[20:40, 20:60] = 255
+    buffer = io.BytesIO()
+    Image.fromarray(mask).save(buffer, "PNG")
+    _upload(tab, p.input.mask, "mask.png", buffer.getvalue(), tab._guarded(tab.on_mask))
+    assert tab.state.result.sample.mask.sum() == 20 * 40
+    depth = io.BytesIO()
+    np.save(depth, np.full((60, 80), 0.8, np.float32))
+    _upload(tab, p.input.depth, "depth.npy", depth.getvalue(), tab._guarded(tab.on_depth))
+    result = tab.state.result
+    assert result.metrics is not None and result.recomputed == ()
+    assert "gt" in tab.clouds and p.layers.images["error_ghost"].visible
+    assert "RMSE" in p.metrics.content
+    _upload(tab, p.input.intrinsics_file, "k.json", b'{"fx": 70, "fy": 70, "cx": 39.5, "cy": 29.5}',
+            tab._guarded(tab.on_intrinsics))
+    assert tab.state.result.K_source == "frame" and tab.state.result.K[0, 0] == 70
+    # A mask of another view is refused, the tab keeps its input.
+    wrong = io.BytesIO()
+    Image.fromarray(np.zeros((10, 50), np.uint8)).save(wrong, "PNG")
+    _upload(tab, p.input.mask, "wrong.png", wrong.getvalue(), tab._guarded(tab.on_mask))
+    assert tab.client.notifications[-1].title == "Upload rejected"
+    assert tab.state.sample.mask.sum() == 20 * 40
+
+
+def test_debug_switches_and_view_controls(tab):
+    p = tab.panels
+    _upload(tab, p.input.photo, "glass.png", _png(), tab._guarded(tab.on_photo))
+    p.debug.drop_transdecomp.value = True  # viser calls on_update synchronously
+    assert tab.state.result.layers.overrides == {"transdecomp": "skipped"}
+    assert tab.state.result.recomputed == ("ghost", "depth_ghost")
+    assert "skipped" in p.debug.summary.content
+    before = len(tab.client.notifications)
+    p.view.mask_only.value = True
+    p.view.point_size.value = 6.0
+    assert tab.state.view.mask_only and tab.state.view.point_size == pytest.approx(0.006)
+    assert len(tab.client.notifications) == before  # a view change runs no model
+    tab.panels.view.spacing.value = 1.5
+    tab.on_view(type("E", (), {"client": tab.client})())
+    assert not tab._auto_spacing and tab.frames["ghost"].position[0] - tab.frames["raw"].position[0] == pytest.approx(1.5)
+
+
+def test_exports_are_downloads(tab):
+    p = tab.panels
+    _upload(tab, p.input.photo, "../../etc/glass.png", _png(), tab._guarded(tab.on_photo))
+    tab._guarded(tab.on_export_figure)(None)
+    tab._guarded(lambda e: tab.on_export_cloud("raw", e))(None)
+    p.export.cloud_format.value = "glb"
+    tab._guarded(lambda e: tab.on_export_cloud("ghost", e))(None)
+    tab._guarded(tab.on_export_layers)(None)
+    tab._guarded(tab.on_export_recording)(None)
+    names = [name for name, _ in tab.client.downloads]
+    assert names[:4] == ["ghost-glass-figure.png", "ghost-glass-raw.ply", "ghost-glass-ghost.glb", "ghost-glass-layers.npz"]
+    assert names[4].endswith(".rrd") and all("/" not in n for n in names)
+    tab._guarded(lambda e: tab.on_export_cloud("gt", e))(None)
+    assert "no ground-truth depth" in tab.client.notifications[-1].body
+
+
+def test_tabs_keep_their_own_results_and_closing_frees_them(app):
+    clients = [FakeClient(app.server, client_id=500 + i) for i in range(2)]
+    tabs = [Tab(app, c) for c in clients]
+    threads = [threading.Thread(target=lambda t=t, i=i: _upload(t, t.panels.input.photo, f"tab{i}.png", _png(seed=i),
+                                                                   t._guarded(t.on_photo))) for i, t in enumerate(tabs)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(60)
+    assert [t.state.result.sample.name for t in tabs] == ["tab0", "tab1"]
+    assert not np.array_equal(tabs[0].state.result.layers.rgb, tabs[1].state.result.layers.rgb)
+    for t in tabs:
+        assert all(n.title != "Something went wrong" for n in t.client.notifications)
+        t.close()
+        assert t.state.result is None and t.state.sample is None and not t.clouds and t.recording.closed
+
+
+def test_start_shows_the_preloaded_sample(app, tmp_path):
+    sample = demo_sample(48, 64)
+    result = app.engine.compute(sample, __import__("ghost_viz.state").state.RunOptions(), {}, index=1)
+    from ghost_viz.scene import build_clouds
+
+    clouds, notes = build_clouds(result)
+    tab = Tab(app, FakeClient(app.server, client_id=900))
+    tab.start((sample, result, {}, clouds, notes))
+    assert tab.state.result is result and tab.clouds is clouds and tab.state.source == "sample"
+    tab.close()
+
+
+def test_cli_defaults_and_errors(tmp_path, capsys):
+    args = build_parser().parse_args([])
+    assert (args.host, args.port, args.depth, args.weights) == ("127.0.0.1", 8080, "mono-lite", None)
+    assert main(["--weights", str(tmp_path / "nowhere"), "--depth", "file:" + str(tmp_path)]) == 2
+    assert "does not exist" in capsys.readouterr().err
