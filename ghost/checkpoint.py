@@ -33,6 +33,7 @@ FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
 BACKBONE_FILE = "backbone.safetensors"
 LITE_BACKBONE_DIM = 64
+INIT_ONLY_FIELDS = ("resnet_weights",)
 # The embedded default, trained on synth-v1 (see its model card).
 DEFAULT_WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "assets" / "weights" / "ghost-lite"
 
@@ -149,8 +150,9 @@ def load_stages(root: str | Path, *, dinov3: str | Path | None = None) -> tuple[
         entry = manifest["stages"].get(name)
         if entry is None:
             raise CheckpointError(f"{root / MANIFEST} has no entry for stage {name!r}")
+        config = {**entry["config"], **{key: None for key in INIT_ONLY_FIELDS if key in entry["config"]}}
         try:
-            network = build_network(name, entry["config"])
+            network = build_network(name, config)
         except TypeError as error:
             raise CheckpointError(f"{root / MANIFEST}: the config of stage {name!r} is invalid: {error}") from error
         load_module(network, root / entry["file"], manifest.get("sha256", {}).get(entry["file"]))
@@ -179,7 +181,11 @@ def save_stages(
     for name in NETWORKS:
         file = f"{name}.safetensors"
         hashes[file] = save_module(networks[name], root / file, dtype=dtype)
-        stages[name] = {"config": dataclasses.asdict(networks[name].config), "file": file}
+        config = dataclasses.asdict(networks[name].config)
+        # Pretrained-initialisation paths (TransDINO's ResNet) only matter when a network is first
+        # built for training; the saved tensors carry those weights, and the path would not exist elsewhere.
+        config.update({key: None for key in INIT_ONLY_FIELDS if key in config})
+        stages[name] = {"config": config, "file": file}
     manifest = {
         "format_version": FORMAT_VERSION,
         "size": size,

@@ -110,3 +110,26 @@ def test_full_size_weights_build_with_a_random_dinov3(tmp_path):
     backbone, networks, _ = load_stages(root)
     assert backbone.dim == 384
     assert networks["transdino"].config.dino_dim == 384
+
+
+def test_pretrained_resnet_path_is_not_needed_to_reload(tmp_path):
+    """A TransDINO built from local ResNet weights reloads on a machine that lacks that folder."""
+    import dataclasses
+    import shutil
+
+    from ghost.models.transdino import TransDINO, TransDINOConfig, build_resnet
+
+    base = TransDINOConfig.preset("lite", 64)
+    resnet_dir = tmp_path / "resnet"
+    build_resnet(base).save_pretrained(resnet_dir)
+    backbone, networks, manifest = load_stages(init_weights(tmp_path / "w", size="lite"))
+    networks["transdino"] = TransDINO(dataclasses.replace(base, resnet_weights=str(resnet_dir)))
+    saved = save_stages(
+        tmp_path / "trained", size="lite", backbone_spec=manifest["backbone"], backbone=backbone,
+        networks=networks, provenance=manifest["provenance"],
+    )
+    shutil.rmtree(resnet_dir)
+    assert json.loads((saved / "manifest.json").read_text())["stages"]["transdino"]["config"]["resnet_weights"] is None
+    _, reloaded, _ = load_stages(saved)
+    for key, value in networks["transdino"].state_dict().items():
+        assert torch.equal(value, reloaded["transdino"].state_dict()[key]), key
