@@ -43,6 +43,7 @@ ABLATIONS: dict[str, tuple[str, ...]] = {
     "tdino+tdecomp+gstnet": ("dafnet",),
 }
 ROW_ORDER = ("raw", *ABLATIONS, "ghost", "opaque")
+GT_NORMALS = ("stored", "depth")
 LABELS = {
     "raw": "{model}",
     "tdino+gstnet": "{model} w/ TDINO + GSTNet",
@@ -77,6 +78,7 @@ def evaluate(
     limit: int | None = None,
     align: str = "scale_shift",
     normal_baseline: int | None = None,
+    gt_normals: str = "stored",
     progress: bool = True,
 ) -> dict[str, dict[str, float]]:
     """Score ``depth_model`` on each frame's raw and GHOST images; write the files; return the summary.
@@ -88,10 +90,17 @@ def evaluate(
         normal_baseline: pixels between neighbours for normals from depth; default
             max(1, round(min(H, W) / 128)): 2 px at 256 x 192, 6 px at 1280 x 720, the baseline at which
             the ground-truth depth of synth-v1 and ClearGrasp real best reproduces their stored normals.
+        gt_normals: the reference normals: ``"stored"`` (the dataset's, as the paper scores them) or
+            ``"depth"`` (derived from the ground-truth depth by the same point-cloud protocol as the
+            predictions). synth-v1 stores Mitsuba's interpolated shading normals, which round off the
+            faces of boxes and bottles (the true depth scores a median of about 21 degrees against them
+            inside the glass, 5 degrees outside); ``"depth"`` removes that floor.
         progress: show a progress bar on stderr.
     """
     if align not in ALIGNMENTS:
         raise ValueError(f"unknown alignment {align!r}; choose one of {', '.join(ALIGNMENTS)}")
+    if gt_normals not in GT_NORMALS:
+        raise ValueError(f"unknown gt_normals {gt_normals!r}; choose one of {', '.join(GT_NORMALS)}")
     frames = open_dataset(data) if isinstance(data, (str, Path)) else data
     frames = frames[:limit] if limit is not None else frames
     out = Path(out)
@@ -110,8 +119,9 @@ def evaluate(
             sample = frames[index]
             name = sample.name
             scored, stage_scores = evaluate_frame(
-                sample, depth_model, pipeline, ablate=ablate, align=align, normal_baseline=normal_baseline
-            )
+                sample, depth_model, pipeline, ablate=ablate, align=align,
+                normal_baseline=normal_baseline, gt_normals=gt_normals,
+            )  # fmt: skip
         except Exception as error:  # one bad frame must not end a long evaluation
             failures.append((name, f"{type(error).__name__}: {error}"))
             bar.write(f"ghost eval: skipped frame {name}: {failures[-1][1]}", file=sys.stderr)
@@ -127,7 +137,10 @@ def evaluate(
     stage_summary = {stage: mean_metrics(values) for stage, values in stages.items()}
     model_name = getattr(depth_model, "name", type(depth_model).__name__)
     n_scored = len(frames) - len(failures)
-    notes = [f"{n_scored} of {len(frames)} frames scored; alignment: {align} (non-metric models only)."]
+    notes = [
+        f"{n_scored} of {len(frames)} frames scored; alignment: {align} (non-metric models only); "
+        f"reference normals: {gt_normals}."
+    ]
     notes += [f"Skipped {name}: {reason}" for name, reason in failures]
     if pipeline is not None and not getattr(pipeline, "trained", True):
         notes.append("The GHOST weights are untrained (random): the GHOST rows are meaningless.")
@@ -150,11 +163,17 @@ def evaluate_frame(
     ablate: bool = False,
     align: str = "scale_shift",
     normal_baseline: int | None = None,
+    gt_normals: str = "stored",
 ) -> tuple[dict[str, tuple[dict[str, float], float, float]], dict[str, dict[str, float]]]:
     """One frame: {row: (metrics, scale, shift)} and {stage: metrics} (see ``evaluate``)."""
     missing = [f for f in ("rgb", "depth", "mask", "K") if getattr(sample, f) is None]
     if missing:
         raise ValueError(f"frame {sample.name!r} has no {', '.join(missing)}: ghost eval needs ground truth")
+    h, w = sample.size
+    baseline = normal_baseline or max(1, round(min(h, w) / 128))
+    if gt_normals == "depth":
+        reference = geometry.normals_from_depth(sample.depth, sample.K, baseline=baseline)
+        sample = sample.replace(normals=reference.astype(np.float32))
     images = {"raw": sample.rgb}
     layers = None
     if pipeline is not None:
@@ -164,8 +183,6 @@ def evaluate_frame(
             images.update({row: pipeline(sample.rgb, skip=skip).composite for row, skip in ABLATIONS.items()})
     if sample.opaque_rgb is not None:
         images["opaque"] = sample.opaque_rgb
-    h, w = sample.size
-    baseline = normal_baseline or max(1, round(min(h, w) / 128))
     scored = {}
     for row, image in images.items():
         prediction = depth_model.predict(image, K=sample.K, key=f"{sample.name}/{row}")
@@ -283,6 +300,8 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ablate", action="store_true", help="also score the paper's Table 5 configurations")
     parser.add_argument("--align", choices=tuple(ALIGNMENTS), default="scale_shift",
                         help="fit of relative depth to the ground truth (metric models are never aligned)")  # fmt: skip
+    parser.add_argument("--gt-normals", choices=GT_NORMALS, default="stored",
+                        help="reference normals: the dataset's (stored) or derived from its depth (depth)")  # fmt: skip
     parser.add_argument("--limit", type=int, help="score only the first N frames")
     parser.add_argument("--out", type=Path, required=True, help="output folder for summary.* and frames.csv")
 
@@ -305,6 +324,7 @@ def run_eval_command(args: argparse.Namespace) -> int:
         summary = evaluate(
             args.data, depth_model, pipeline, args.out,
             ablate=args.ablate, limit=args.limit, align=getattr(args, "align", "scale_shift"),
+            gt_normals=getattr(args, "gt_normals", "stored"),
         )  # fmt: skip
     except (FileNotFoundError, ValueError) as error:
         print(f"ghost eval: {error}", file=sys.stderr)

@@ -142,3 +142,17 @@ def test_command_with_a_real_untrained_pipeline(synth_val_dir, frames, tmp_path,
     assert "untrained" in capsys.readouterr().out
     assert set(json.loads((tmp_path / "eval" / "summary.json").read_text())) == {"raw", "ghost", "opaque"}
     assert set(json.loads((tmp_path / "eval" / "stages.json").read_text())) == {"transdino", "dafnet", "transdecomp"}
+
+
+def test_depth_derived_reference_normals_remove_the_floor(synth_val_dir, frames, tmp_path):
+    """With gt_normals="depth", the true depth scores ~0 degrees; against the stored normals it cannot."""
+    write_maps(tmp_path / "depth", frames)
+    model = get_depth_model(f"file:{tmp_path / 'depth'}")
+    stored = evaluate(synth_val_dir, model, None, tmp_path / "stored", limit=3, progress=False)
+    derived = evaluate(synth_val_dir, model, None, tmp_path / "derived", limit=3, progress=False, gt_normals="depth")
+    assert derived["opaque"]["normal_mean"] == pytest.approx(0, abs=1e-3)
+    assert stored["opaque"]["normal_mean"] > 5
+    assert derived["raw"]["normal_mean"] > 5  # the see-through depth still misses the glass surface
+    assert "reference normals: depth" in (tmp_path / "derived" / "summary.md").read_text()
+    with pytest.raises(ValueError, match="gt_normals"):
+        evaluate(synth_val_dir, model, None, tmp_path / "bad", limit=1, progress=False, gt_normals="magic")
