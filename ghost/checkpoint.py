@@ -3,7 +3,8 @@
 Layout::
 
     DIR/manifest.json               format version, size, backbone, each stage's config, provenance,
-                                    and the SHA-256 of every weights file
+                                    the SHA-256 of every weights file, and optionally "model_size"
+                                    [H, W], the resolution the networks were trained at (default 256x256)
     DIR/backbone.safetensors        the lite backbone (absent for DINOv3, which lives in its own HF folder)
     DIR/transdino.safetensors  DIR/transdecomp.safetensors  DIR/dafnet.safetensors  DIR/geosemtransnet.safetensors
 

@@ -6,8 +6,8 @@ normals and their vMF concentration; GeoSemTransNet repaints the object from RGB
 conditioned on normals, mask and F x alpha. The backbone runs once and its features feed TransDINO,
 DAF-Net and GeoSemTransNet.
 
-Networks run at ``model_size`` (256x256, the paper's size, whatever the input's aspect ratio); every
-output is resized back to the input resolution. Overrides reproduce the paper's ablations (Table 5):
+Networks run at ``model_size`` (256x256, the paper's size, whatever the input's aspect ratio, unless the
+manifest records another training size); every output is resized back to the input resolution. Overrides reproduce the paper's ablations (Table 5):
 a given mask skips TransDINO, given normals skip DAF-Net, and ``skip`` drops TransDecomp (alpha = F = 0)
 or DAF-Net (normals = 0). Stages that did not run have confidence 0, which means "no estimate".
 """
@@ -87,7 +87,9 @@ class GhostPipeline:
         """Load a weights directory (default: the embedded GHOST-lite in assets/)."""
         backbone, networks, manifest = load_stages(weights or default_weights_dir(), dinov3=dinov3)
         trained = bool(manifest["provenance"].get("trained", False))
-        return cls(backbone, networks, trained=trained, manifest=manifest, bf16=bf16)
+        # Weights trained below the paper's 256x256 (the lite ones, on a CPU) record their resolution.
+        model_size = tuple(manifest.get("model_size", MODEL_SIZE))
+        return cls(backbone, networks, model_size=model_size, trained=trained, manifest=manifest, bf16=bf16)
 
     @contextmanager
     def _precision(self) -> Iterator[None]:

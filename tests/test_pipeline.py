@@ -91,3 +91,15 @@ def test_bf16_autocast_runs(tmp_path):
     pipeline = GhostPipeline.from_pretrained(init_weights(tmp_path / "w", size="lite"), bf16=True)
     layers = pipeline(np.random.default_rng(3).random((96, 128, 3), dtype=np.float32))
     _check_layers(layers, 96, 128)
+
+
+def test_manifest_model_size_is_used(tmp_path):
+    import json
+
+    root = init_weights(tmp_path / "w", size="lite")
+    manifest = json.loads((root / "manifest.json").read_text())
+    manifest["model_size"] = [128, 160]
+    (root / "manifest.json").write_text(json.dumps(manifest))
+    layers = GhostPipeline.from_pretrained(root)(np.random.default_rng(4).random((90, 120, 3), dtype=np.float32))
+    assert layers.model_size == (128, 160)
+    assert layers.composite.shape == (90, 120, 3)
