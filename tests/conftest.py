@@ -6,6 +6,7 @@ import os
 from pathlib import Path
 
 import pytest
+import torch
 
 SHARED_DATA = Path(os.environ.get("GHOST_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 
@@ -35,3 +36,13 @@ def cleargrasp_synthetic_dir() -> Path:
 @pytest.fixture(scope="session")
 def synth_val_dir() -> Path:
     return _shared("synth-v1/val")
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """Run a module's tiny convolutions on one thread: they gain nothing from a second one, and on a
+    shared 2-core machine the threads' spin-waiting makes them many times slower. Restored after."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)

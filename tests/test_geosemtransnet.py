@@ -29,14 +29,7 @@ def _inputs(b: int, h: int, w: int, dim: int, *, seed: int = 0) -> tuple:
     return rgb, foreground, alpha, normal, mask, DinoFeatures(patch=grids[-1], layers=grids)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    # Tiny convolutions gain nothing from a second thread, and on a shared 2-core machine the
-    # threads' spin-waiting makes them many times slower; the global is restored afterwards.
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
