@@ -12,7 +12,8 @@ Conventions, stated once for the whole project:
   surface facing the camera has negative z). Pixels outside the mask are 0.
 * ``confidence`` is the vMF concentration kappa (> 0, unitless; larger = more certain) inside the
   mask, 0 outside.
-* Sizes are ``(H, W)`` tuples. Timings are seconds per stage, keyed by stage name.
+* Sizes are ``(H, W)`` tuples. Timings are seconds per stage that ran, keyed by stage name; stages
+  reused from an earlier run with the same inputs are listed in ``reused`` instead.
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ class GhostLayers:
     model_size: tuple[int, int]  # (H, W) the networks ran at
     timings: dict[str, float] = field(default_factory=dict)
     overrides: dict[str, Override] = field(default_factory=dict)
+    reused: tuple[str, ...] = ()  # stages whose outputs came from an earlier run with the same inputs
     trained: bool = True  # False when the weights were randomly initialised
 
     def __post_init__(self) -> None:

@@ -14,8 +14,10 @@ or DAF-Net (normals = 0). Stages that did not run have confidence 0, which means
 
 from __future__ import annotations
 
+import hashlib
 import time
-from collections.abc import Collection
+from collections import OrderedDict
+from collections.abc import Callable, Collection
 from contextlib import contextmanager, nullcontext
 from pathlib import Path
 from typing import Iterator
@@ -31,6 +33,14 @@ from ghost.layers import GhostLayers, Override
 MODEL_SIZE = (256, 256)
 SKIPPABLE = frozenset({"transdecomp", "dafnet"})
 MASK_THRESHOLD = 0.5
+CACHED_RUNS = 8  # stage outputs kept per stage, so an ablation switch re-runs only what it changes
+
+
+def _digest(array: np.ndarray | None) -> str | None:
+    if array is None:
+        return None
+    array = np.ascontiguousarray(array)
+    return hashlib.blake2b(array.tobytes(), digest_size=16).hexdigest() + str(array.shape)
 
 
 def _to_tensor(image: np.ndarray) -> torch.Tensor:
@@ -75,6 +85,9 @@ class GhostPipeline:
         self.trained = trained
         self.manifest = manifest or {}
         self.bf16 = bf16
+        # stage name -> {key of the stage's inputs: its model-resolution outputs}, least recent first.
+        # The networks are deterministic in eval mode, so equal inputs give equal outputs.
+        self._cache: dict[str, OrderedDict] = {}
 
     @classmethod
     def from_pretrained(
@@ -91,6 +104,10 @@ class GhostPipeline:
         model_size = tuple(manifest.get("model_size", MODEL_SIZE))
         return cls(backbone, networks, model_size=model_size, trained=trained, manifest=manifest, bf16=bf16)
 
+    def clear_cache(self) -> None:
+        """Forget the stage outputs of earlier runs (the next call runs every stage)."""
+        self._cache.clear()
+
     @contextmanager
     def _precision(self) -> Iterator[None]:
         context = torch.autocast("cpu", dtype=torch.bfloat16) if self.bf16 else nullcontext()
@@ -104,14 +121,20 @@ class GhostPipeline:
         mask: np.ndarray | None = None,
         normals: np.ndarray | None = None,
         skip: Collection[str] = (),
+        on_stage: Callable[[str], None] | None = None,
     ) -> GhostLayers:
         """Run GHOST on one image.
+
+        A stage whose inputs equal those of one of the last few runs is not run again: its outputs
+        are reused and it appears in ``layers.reused`` instead of ``layers.timings``. Toggling an
+        ablation therefore costs only the stages downstream of the change.
 
         Args:
             rgb: (H, W, 3) float32 in [0, 1].
             mask: optional (H, W) bool; replaces TransDINO's mask.
             normals: optional (H, W, 3) unit normals (OpenCV camera frame); replace DAF-Net's.
             skip: stages to drop, a subset of {"transdecomp", "dafnet"} (the paper's ablations).
+            on_stage: called with a stage's name just before it runs (for progress reports).
         """
         rgb = np.asarray(rgb, dtype=np.float32)
         if rgb.ndim != 3 or rgb.shape[2] != 3:
@@ -126,21 +149,36 @@ class GhostPipeline:
 
         timings: dict[str, float] = {}
         overrides: dict[str, Override] = {}
+        reused: list[str] = []
 
-        @contextmanager
-        def timed(stage: str) -> Iterator[None]:
+        def stage(name: str, key: tuple, run: Callable[[], object]):
+            cache = self._cache.setdefault(name, OrderedDict())
+            if key in cache:
+                cache.move_to_end(key)
+                reused.append(name)
+                return cache[key]
+            if on_stage is not None:
+                on_stage(name)
             start = time.perf_counter()
-            yield
-            timings[stage] = time.perf_counter() - start
+            outputs = run()
+            timings[name] = time.perf_counter() - start
+            cache[key] = outputs
+            if len(cache) > CACHED_RUNS:
+                cache.popitem(last=False)
+            return outputs
+
+        # Each key names everything the stage's outputs depend on, upstream choices included.
+        image_key = (_digest(rgb), self.model_size, self.bf16)
+        mask_key = (*image_key, _digest(None if mask is None else np.asarray(mask, dtype=bool)))
+        decomp_key = (*mask_key, "transdecomp" in skip)
+        normal_key = (*decomp_key, "dafnet" in skip, _digest(None if normals is None else np.asarray(normals)))
 
         with self._precision():
             image = _resize(_to_tensor(rgb), self.model_size).clamp(0, 1)
-            with timed("backbone"):
-                features = self.backbone(image)
+            features = stage("backbone", image_key, lambda: self.backbone(image))
 
             if mask is None:
-                with timed("transdino"):
-                    logits = self.networks["transdino"](image, features)
+                logits = stage("transdino", image_key, lambda: self.networks["transdino"](image, features))
                 prob_small = torch.sigmoid(logits.float())
                 full_prob = _resize(prob_small, size)
                 full_mask = full_prob > MASK_THRESHOLD
@@ -155,8 +193,9 @@ class GhostPipeline:
                 overrides["transdecomp"] = "skipped"
                 alpha_small = foreground_small = torch.zeros_like(mask_small)
             else:
-                with timed("transdecomp"):
-                    alpha_small, foreground_small = self.networks["transdecomp"](image, mask_small)
+                alpha_small, foreground_small = stage(
+                    "transdecomp", decomp_key, lambda: self.networks["transdecomp"](image, mask_small)
+                )
 
             if normals is not None:
                 overrides["dafnet"] = "given"
@@ -169,16 +208,20 @@ class GhostPipeline:
                 normal_small = torch.zeros_like(image)
                 kappa_small = torch.zeros_like(mask_small)
             else:
-                with timed("dafnet"):
-                    normal_small, kappa_small = self.networks["dafnet"](
-                        image, mask_small, alpha_small, foreground_small, features
-                    )
+                normal_small, kappa_small = stage(
+                    "dafnet",
+                    decomp_key,
+                    lambda: self.networks["dafnet"](image, mask_small, alpha_small, foreground_small, features),
+                )
                 normal_full = None
 
-            with timed("geosemtransnet"):
-                textured_small = self.networks["geosemtransnet"](
+            textured_small = stage(
+                "geosemtransnet",
+                normal_key,
+                lambda: self.networks["geosemtransnet"](
                     image, foreground_small, alpha_small, normal_small, mask_small, features
-                )
+                ),
+            )
 
         inside = full_mask.float()
         if normal_full is None:
@@ -200,5 +243,6 @@ class GhostPipeline:
             model_size=(int(self.model_size[0]), int(self.model_size[1])),
             timings=timings,
             overrides=overrides,
+            reused=tuple(reused),
             trained=self.trained,
         )

@@ -31,6 +31,7 @@ log = logging.getLogger(__name__)
 
 Progress = Callable[[str, dict[str, float]], None]
 STAGE_LABELS = {
+    "ghost": "GHOST pipeline",
     "backbone": "Backbone",
     "transdino": "TransDINO",
     "transdecomp": "TransDecomp",
@@ -51,7 +52,7 @@ def _same(a: Any, b: Any) -> bool:
 def cached(cache: dict, stage: str, key: tuple, make: Callable[[], Any]) -> tuple[Any, bool]:
     """(value, recomputed): ``cache[stage]`` when its key matches ``key`` element by element, else ``make()``."""
     hit = cache.get(stage)
-    if hit is not None and len(hit[0]) == len(key) and all(_same(a, b) for a, b in zip(hit[0], key)):
+    if hit is not None and len(hit[0]) == len(key) and all(_same(a, b) for a, b in zip(hit[0], key, strict=True)):
         return hit[1], False
     value = make()
     cache[stage] = (key, value)
@@ -110,8 +111,9 @@ class Engine:
             if sample.normals is not None:
                 normals = sample.normals
             elif sample.depth is not None and sample.K is not None:
+                baseline = max(1, round(min(h, w) / 256))
                 normals, _ = cached(cache, "gt_normals", (sample.depth, _k_key(sample.K)),
-                                    lambda: geometry.normals_from_depth(sample.depth, sample.K, baseline=max(1, round(min(h, w) / 256))))
+                                    lambda: geometry.normals_from_depth(sample.depth, sample.K, baseline=baseline))
                 notes.append("ground-truth normals taken from the ground-truth depth")
             else:
                 notes.append("no ground-truth normals: DAF-Net ran")
@@ -121,8 +123,16 @@ class Engine:
             notes.append("DAF-Net given ground truth, so 'drop DAF-Net' is ignored")
 
         tell("GHOST pipeline", timings)
-        layers, fresh = cached(cache, "ghost", (sample.rgb, mask, normals, skip),
-                               lambda: self.pipeline(sample.rgb, mask=mask, normals=normals, skip=skip))
+
+        def run_ghost():
+            # The pipeline names each network as it starts ("Running: DAF-Net", not one long
+            # "GHOST pipeline") and re-runs only the stages a switch changes.
+            def on_stage(name: str) -> None:
+                tell(STAGE_LABELS.get(name, name), timings)
+
+            return self.pipeline(sample.rgb, mask=mask, normals=normals, skip=skip, on_stage=on_stage)
+
+        layers, fresh = cached(cache, "ghost", (sample.rgb, mask, normals, skip), run_ghost)
         if fresh:
             recomputed.append("ghost")
             timings.update(layers.timings)

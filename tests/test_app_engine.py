@@ -18,7 +18,7 @@ from ghost_viz import export, scene
 from ghost_viz.engine import Engine
 from ghost_viz.rerun_log import TabRecording
 from ghost_viz.state import RunOptions, ViewSettings
-from ghost_viz.testing import random_engine
+from ghost.layers import GhostLayers
 
 H, W = 96, 128
 
@@ -40,9 +40,55 @@ class CountingDepth:
         return DepthPrediction(depth=depth, K=self.K, confidence=rgb.mean(axis=2).astype(np.float32), metric=self.metric)
 
 
+class StubPipeline:
+    """GhostPipeline's contract without the networks (the real one runs in test_app_tab and the e2e test)."""
+
+    trained = False
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def __call__(self, rgb, *, mask=None, normals=None, skip=(), on_stage=None):
+        self.calls += 1
+        for stage in ("backbone", "transdino", "transdecomp", "dafnet", "geosemtransnet"):
+            if on_stage is not None:
+                on_stage(stage)
+        h, w = rgb.shape[:2]
+        overrides = {}
+        if mask is None:
+            mask = rgb.mean(axis=2) > 0.5
+        else:
+            overrides["transdino"] = "given"
+        zeros = np.zeros((h, w), np.float32)
+        alpha = zeros if "transdecomp" in skip else mask.astype(np.float32) * 0.5
+        if "transdecomp" in skip:
+            overrides["transdecomp"] = "skipped"
+        if normals is not None:
+            overrides["dafnet"] = "given"
+        else:
+            normals = np.zeros((h, w, 3), np.float32)
+            if "dafnet" in skip:
+                overrides["dafnet"] = "skipped"
+            else:
+                normals[mask] = (0.0, 0.0, -1.0)
+        textured = np.full_like(rgb, 0.4)
+        return GhostLayers(
+            rgb=rgb, mask_prob=mask.astype(np.float32), mask=mask, alpha=alpha, foreground=alpha, normal=normals,
+            confidence=np.where(mask, 5.0, 0.0).astype(np.float32), textured=textured,
+            composite=np.where(mask[..., None], textured, rgb), input_size=(h, w), model_size=(256, 256),
+            timings={"backbone": 0.001, "transdino": 0.001}, overrides=overrides, trained=False,
+        )  # fmt: skip
+
+
+@pytest.fixture
+def pipeline():
+    return StubPipeline()
+
+
 @pytest.fixture(scope="module")
-def pipeline(tmp_path_factory):
-    return random_engine(tmp_path_factory.mktemp("weights")).pipeline
+def truth_result():
+    """One run on a frame with every kind of ground truth, shared by the read-only tests below."""
+    return Engine(StubPipeline(), CountingDepth()).compute(_sample(truth=True), RunOptions(), {}, index=1)
 
 
 def _sample(*, truth: bool) -> Sample:
@@ -80,6 +126,7 @@ def test_switches_rerun_only_what_changed(pipeline):
     engine.compute(sample, RunOptions(), cache, index=1)
     dropped = engine.compute(sample, RunOptions(drop_dafnet=True), cache, index=2)
     assert dropped.recomputed == ("ghost", "depth_ghost") and dropped.layers.overrides == {"dafnet": "skipped"}
+    assert pipeline.calls == 2
     given = engine.compute(sample, RunOptions(gt_mask=True, gt_normals=True), cache, index=3)
     assert given.layers.overrides == {"transdino": "given", "dafnet": "given"}
     np.testing.assert_array_equal(given.layers.mask, sample.mask)
@@ -120,9 +167,8 @@ def test_relative_depth_is_aligned_to_the_ground_truth(pipeline):
     assert math.isclose(float(np.median(d[d > 0])), 1.0, rel_tol=1e-3) and plain.metrics is None
 
 
-def test_clouds_are_capped_styled_and_drawn(pipeline):
-    engine = Engine(pipeline, CountingDepth())
-    result = engine.compute(_sample(truth=True), RunOptions(), {}, index=1)
+def test_clouds_are_capped_styled_and_drawn(truth_result):
+    result = truth_result
     clouds, notes = scene.build_clouds(result, max_points=H * W // 4)
     assert set(clouds) == {"raw", "ghost", "gt"} and notes
     assert all(len(c.points) <= H * W // 4 for c in clouds.values())
@@ -155,9 +201,8 @@ def test_clouds_are_capped_styled_and_drawn(pipeline):
         server.stop()
 
 
-def test_exports(pipeline, tmp_path):
-    engine = Engine(pipeline, CountingDepth())
-    result = engine.compute(_sample(truth=True), RunOptions(), {}, index=1)
+def test_exports(truth_result):
+    result = truth_result
     render = np.full((60, 80, 3), 128, np.uint8)
     figure = export.figure(result, {"raw": render, "ghost": render})
     assert figure.ndim == 3 and figure.shape[1] > 8 * 100
@@ -171,13 +216,13 @@ def test_exports(pipeline, tmp_path):
     assert export.safe_stem("!!!") == "frame" and len(export.safe_stem("a" * 9000 + ".png")) <= 64
 
 
-def test_recording_holds_every_run_after_each_flush(pipeline, tmp_path):
-    engine = Engine(pipeline, CountingDepth())
+def test_recording_holds_every_run_after_each_flush(truth_result, tmp_path):
+    import dataclasses
+
     recording = TabRecording(tmp_path / "tab.rrd", tab_id=1)
-    for index, options in enumerate([RunOptions(), RunOptions(drop_transdecomp=True)], start=1):
-        result = engine.compute(_sample(truth=True), options, {}, index=index)
-        clouds, _ = scene.build_clouds(result)
-        recording.log_run(result, clouds)
+    clouds, _ = scene.build_clouds(truth_result)
+    for index in (1, 2):
+        recording.log_run(dataclasses.replace(truth_result, index=index), clouds)
     # Not closed: this is what a killed server leaves behind.
     printed = _rrd_print(tmp_path / "tab.rrd")
     for entity in ("/layers/composite", "/world/raw/camera/depth", "/world/ghost/points", "/world/gt/camera",

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -166,3 +167,78 @@ def test_cli_defaults_and_errors(tmp_path, capsys):
     assert (args.host, args.port, args.depth, args.weights) == ("127.0.0.1", 8080, "mono-lite", None)
     assert main(["--weights", str(tmp_path / "nowhere"), "--depth", "file:" + str(tmp_path)]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_a_waiting_tab_is_told_its_place(app, tab):
+    _upload(tab, tab.panels.input.photo, "glass.png", _png(), tab._guarded(tab.on_photo))
+    release, started = threading.Event(), threading.Event()
+    app.queue.submit(lambda: (started.set(), release.wait(30)))  # another tab's long run
+    assert started.wait(10)
+    runner = threading.Thread(target=tab._guarded(lambda: tab.request_run()))
+    runner.start()
+    time.sleep(0.3)
+    waiting = [n for n in tab.client.notifications if n.title == "Waiting for the model"]
+    assert waiting and "1 run from other tabs ahead" in waiting[-1].body
+    release.set()
+    runner.join(60)
+    assert tab.client.notifications[-1].title.startswith("Done")
+
+
+def test_a_failing_model_is_reported_and_the_tab_keeps_its_run(app, tab, monkeypatch):
+    _upload(tab, tab.panels.input.photo, "glass.png", _png(), tab._guarded(tab.on_photo))
+    before = tab.state.result
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("depth model crashed")
+
+    monkeypatch.setattr(app.engine.depth_model, "predict", broken)
+    tab.panels.debug.drop_dafnet.value = True
+    failed = tab.client.notifications[-1]
+    assert failed.title == "Run failed" and "crashed" in failed.body and failed.color == "red"
+    assert tab.state.result is before
+    monkeypatch.undo()
+    tab.panels.debug.drop_dafnet.value = False
+    tab.panels.debug.drop_dafnet.value = True
+    assert tab.state.result.layers.overrides == {"dafnet": "skipped"}
+
+
+def test_an_upload_that_declares_too_many_bytes_is_dropped_before_it_arrives(app):
+    from types import SimpleNamespace
+
+    from ghost_viz.inputs import MAX_UPLOAD_BYTES
+
+    handlers = []
+    client = FakeClient(app.server, client_id=950)
+    client._websock_connection = SimpleNamespace(register_handler=lambda cls, cb: handlers.append(cb))
+    tab = Tab(app, client)
+    uploads = app.server.gui._current_file_upload_states
+    uploads["t1"] = {"client_id": 950, "parts": {}}
+    handlers[0](950, SimpleNamespace(size_bytes=MAX_UPLOAD_BYTES + 1, transfer_uuid="t1", filename="../huge.png"))
+    assert "t1" not in uploads
+    assert client.notifications[-1].title == "Upload rejected" and "huge" in client.notifications[-1].body
+    tab.close()
+
+
+@pytest.mark.parametrize("path", ["/../../../../etc/passwd", "/..%2f..%2f..%2fetc%2fpasswd", "/%2e%2e/%2e%2e/etc/passwd"])
+def test_the_server_serves_no_file_outside_its_client(app, path):
+    import http.client
+
+    connection = http.client.HTTPConnection("127.0.0.1", app.port, timeout=10)
+    connection.request("GET", path)  # http.client sends the path as it is, like curl --path-as-is
+    response = connection.getresponse()
+    body = response.read()
+    assert response.status in (400, 403, 404) and b"root:" not in body
+
+
+def test_the_server_binds_loopback_by_default(app):
+    assert app.server.get_host() in ("127.0.0.1", "localhost")
+
+
+def test_progress_names_each_network_as_it_starts(app):
+    seen = []
+    sample = demo_sample(48, 64)
+    app.engine.pipeline.clear_cache()  # an earlier test ran this frame: its stages would be reused
+    app.engine.compute(sample, __import__("ghost_viz.state").state.RunOptions(), {}, index=1,
+                       progress=lambda stage, done: seen.append(stage))
+    assert seen[:2] == ["GHOST pipeline", "Backbone"]
+    assert {"TransDINO", "TransDecomp", "DAF-Net", "GeoSemTransNet", "Depth (raw)", "Depth (GHOST)"} <= set(seen)

@@ -44,7 +44,9 @@ def test_layers_at_input_resolution(pipeline, h, w):
 
 def test_predicted_mask_path_and_determinism(pipeline):
     rgb = np.random.default_rng(1).random((200, 300, 3), dtype=np.float32)
-    a, b = pipeline(rgb), pipeline(rgb)
+    a = pipeline(rgb)
+    pipeline.clear_cache()
+    b = pipeline(rgb)
     _check_layers(a, 200, 300)
     assert "transdino" in a.timings and not a.overrides
     for name, array in a.arrays().items():
@@ -103,3 +105,30 @@ def test_manifest_model_size_is_used(tmp_path):
     layers = GhostPipeline.from_pretrained(root)(np.random.default_rng(4).random((90, 120, 3), dtype=np.float32))
     assert layers.model_size == (128, 160)
     assert layers.composite.shape == (90, 120, 3)
+
+
+def test_unchanged_stages_are_reused(tmp_path):
+    pipeline = GhostPipeline.from_pretrained(init_weights(tmp_path / "w", size="lite"))
+    rgb = np.random.default_rng(5).random((120, 160, 3), dtype=np.float32)
+    started = []
+    first = pipeline(rgb, on_stage=started.append)
+    assert started == ["backbone", "transdino", "transdecomp", "dafnet", "geosemtransnet"]
+    assert first.reused == ()
+
+    started.clear()
+    dropped = pipeline(rgb, skip=("dafnet",), on_stage=started.append)
+    assert started == ["geosemtransnet"]  # only what the switch changes runs again
+    assert dropped.reused == ("backbone", "transdino", "transdecomp")
+    assert set(dropped.timings) == {"geosemtransnet"}
+
+    started.clear()
+    again = pipeline(rgb, on_stage=started.append)
+    assert started == [] and len(again.reused) == 5
+    for name, array in first.arrays().items():
+        assert np.array_equal(array, again.arrays()[name]), name
+
+    mask = np.zeros((120, 160), bool)
+    mask[40:80, 50:110] = True
+    started.clear()
+    pipeline(rgb, mask=mask, on_stage=started.append)
+    assert started == ["transdecomp", "dafnet", "geosemtransnet"]
