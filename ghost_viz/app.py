@@ -67,7 +67,7 @@ class GhostVizApp:
     ) -> None:
         self.engine = engine
         self.queue = ModelQueue()
-        self.dataset = open_dataset(data) if data else None
+        self.dataset = open_dataset(data) if data else self._bundled_samples()
         self.frame_names: list[str] = list(self.dataset.names) if self.dataset is not None else []
         self.session_dir = Path(session_dir)
         self.session_dir.mkdir(parents=True, exist_ok=True)
@@ -85,15 +85,23 @@ class GhostVizApp:
     def port(self) -> int:
         return self.server.get_port()
 
+    @staticmethod
+    def _bundled_samples():
+        """The sample frames in assets/ (the frame picker without --data), or None."""
+        if not SAMPLES_DIR.is_dir():
+            return None
+        try:
+            return open_dataset(SAMPLES_DIR)
+        except (FileNotFoundError, ValueError):
+            log.exception("cannot read the bundled samples in %s", SAMPLES_DIR)
+            return None
+
     def _preload_sample(self) -> tuple[Sample, str]:
-        for source in (self.dataset, SAMPLES_DIR):
-            if source is None or (isinstance(source, Path) and not source.is_dir()):
-                continue
+        if self.dataset is not None:
             try:
-                dataset = source if not isinstance(source, Path) else open_dataset(source)
-                return dataset[0], f"{dataset.root}"
-            except Exception:  # a broken sample folder must not stop the server
-                log.exception("cannot read a sample from %s", source)
+                return self.dataset[0], f"{self.dataset.root}"
+            except Exception:  # a broken frame must not stop the server
+                log.exception("cannot read the first frame of %s", self.dataset.root)
         return demo_sample(), "a drawn demo frame"
 
     def _preload(self) -> Initial | None:
@@ -141,7 +149,7 @@ class GhostVizApp:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="ghost-viz", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="ghost-viz", description="The GHOST viser app: every layer, and both depths in 3D.")
     parser.add_argument("--host", default="127.0.0.1", help="address to bind (default: loopback only)")
     parser.add_argument("--port", type=int, default=8080, help="port (viser tries the next ones when it is taken)")
     parser.add_argument("--weights", default=None, help="GHOST weights directory (default: the embedded GHOST-lite)")

@@ -122,7 +122,7 @@ def _decode_raster(data: bytes, kind: Kind, name: str) -> np.ndarray:
             raise
         except (Image.DecompressionBombError, Image.DecompressionBombWarning) as error:
             raise UploadError(f"{name} declares too many pixels; the limit is {MAX_DECODE_PIXELS / 1e6:.0f} MP") from error
-        except (OSError, SyntaxError, ValueError, Image.DecompressionBombError, Image.DecompressionBombWarning) as error:
+        except (OSError, SyntaxError, ValueError) as error:
             raise UploadError(f"{name} is not a readable {kind.upper()} image: {error}") from error
     if kind == "png":
         # Pillow clips 16-bit colour PNGs to 8 bits; OpenCV keeps them. Pillow has already checked the file.
@@ -293,5 +293,6 @@ def match_size(array: np.ndarray, size: tuple[int, int], what: str, original: tu
     oh, ow = original
     if not (math.isclose(w / h, ow / oh, rel_tol=0.01) or (h, w) == tuple(original)):
         raise UploadError(f"the {what} is {w}x{h} but the photo is {ow}x{oh}: they must show the same view")
-    out = cv2.resize(array.astype(np.uint8) if array.dtype == np.bool_ else array, (size[1], size[0]), interpolation=cv2.INTER_NEAREST)
+    source = array.astype(np.uint8) if array.dtype == np.bool_ else array
+    out = cv2.resize(source, (size[1], size[0]), interpolation=cv2.INTER_NEAREST)
     return out.astype(bool) if array.dtype == np.bool_ else out

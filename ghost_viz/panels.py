@@ -20,7 +20,7 @@ from ghost_viz.state import CLOUD_TITLES, CLOUDS, RunResult, ViewSettings
 GUI_IMAGE_WIDTH = 320  # layer thumbnails are sent at this width; the figure export uses full size
 LAYER_KEYS = ("rgb", "mask", "alpha", "foreground", "normal", "confidence", "textured", "composite")
 DEPTH_KEYS = ("depth_raw", "depth_ghost", "depth_gt", "error_raw", "error_ghost")
-TITLES = dict(zip(LAYER_KEYS, FIG1_CAPTIONS)) | {
+TITLES = dict(zip(LAYER_KEYS, FIG1_CAPTIONS, strict=True)) | {
     "depth_raw": "Depth from the raw photo", "depth_ghost": "Depth from the GHOST image", "depth_gt": "Ground-truth depth",
     "error_raw": "|error| raw", "error_ghost": "|error| GHOST",
 }  # fmt: skip
@@ -134,8 +134,8 @@ def make_panels(gui: viser.GuiApi, *, frames: list[str], view: ViewSettings, fov
     with tabs.add_tab("Debug", viser.Icon.BUG):
         gui.add_markdown("Replace a stage by ground truth or drop it (the paper's Tables 5-6); "
                          "only what changed runs again.")
-        gt_mask = gui.add_checkbox("TransDINO → ground-truth mask", False)
-        gt_normals = gui.add_checkbox("DAF-Net → ground-truth normals", False)
+        gt_mask = gui.add_checkbox("GT mask for TransDINO", False, hint="replace TransDINO's mask by the ground truth")
+        gt_normals = gui.add_checkbox("GT normals for DAF-Net", False, hint="replace DAF-Net's normals by the ground truth")
         drop_transdecomp = gui.add_checkbox("Drop TransDecomp", False)
         drop_dafnet = gui.add_checkbox("Drop DAF-Net", False)
         summary = gui.add_markdown("")

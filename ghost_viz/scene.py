@@ -66,7 +66,8 @@ def build_clouds(result: RunResult, *, max_points: int = MAX_CLOUD_POINTS) -> tu
     stride = grid_stride((h, w), max_points)
     notes = [] if stride == 1 else [f"clouds thinned to one pixel in {stride}x{stride} (at most {max_points:,} points each)"]
     grid = np.s_[::stride, ::stride]
-    images = {"raw": layers.rgb, "ghost": layers.composite, "gt": result.sample.opaque_rgb if result.sample.opaque_rgb is not None else layers.rgb}
+    painted = result.sample.opaque_rgb  # the ground-truth cloud wears the painted photo where there is one
+    images = {"raw": layers.rgb, "ghost": layers.composite, "gt": painted if painted is not None else layers.rgb}
     maps = {name: result.depths[name].depth for name in ("raw", "ghost")}
     if gt is not None:
         maps["gt"] = gt
@@ -164,7 +165,7 @@ def draw_clouds(scene, clouds: dict[str, Cloud], view: ViewSettings) -> tuple[di
         depth = np.median(cloud.points[:, 2]) if len(cloud.points) else 1.0
         scene.add_camera_frustum(
             f"/clouds/{name}/frustum", fov=vertical_fov(cloud.K, h), aspect=w / h, scale=0.15 * float(depth),
-            image=cloud.texture, format="jpeg", color=(90, 90, 90), visible=view.frustums,
+            image=cloud.texture, format="jpeg", color=(90, 90, 90), thickness=0.004 * float(depth), visible=view.frustums,
         )
         scene.add_label(f"/clouds/{name}/label", CLOUD_TITLES[name], position=(0.0, -0.12 * float(depth), 0.0))
         drawn[name] = int(len(points))

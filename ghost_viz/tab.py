@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import logging
 import math
 import threading
@@ -49,6 +50,7 @@ log = logging.getLogger(__name__)
 
 RENDER_SIZE = (360, 480)  # (H, W) of each cloud render in the figure export
 EXPECTED_STAGES = ("backbone", "transdino", "transdecomp", "dafnet", "geosemtransnet", "depth_raw", "depth_ghost")
+STEP_OF = {STAGE_LABELS[s]: i for i, s in enumerate(EXPECTED_STAGES)}  # progress-bar position of each stage
 
 
 def _seconds(timings: dict[str, float]) -> str:
@@ -69,11 +71,15 @@ class Tab:
         self.last_timing: dict[str, float] = {}  # the latest upload-to-clouds latency, split by stage
         self.shown = threading.Condition()  # notified after every run shown (tests and benchmarks wait on it)
         self._queued = False
-        self._draw_lock = threading.Lock()
+        self._draw_lock = threading.Lock()  # the scene nodes
+        self._panel_lock = threading.Lock()  # the GUI panels and the recording
         self._redraw_wanted = False
-        self._camera_set = False
+        self._camera_set = False  # the view is aimed at the clouds once the browser reports its camera
         self._auto_spacing = True  # until the user moves the distance slider
-        client.scene.set_up_direction("-y")  # the OpenCV camera frame: y points down
+        # The OpenCV camera frame has y down; "up" is set on the camera only (see reset_camera), since a
+        # scene-wide up direction that reaches the browser after the camera would rotate the view away.
+        if hasattr(client.camera, "on_update"):
+            client.camera.on_update(self._on_camera)
         self._wire()
         self._watch_upload_sizes()
 
@@ -150,12 +156,23 @@ class Tab:
 
     # --- inputs --------------------------------------------------------------------------------
 
+    @staticmethod
+    def _take(handle: viser.GuiUploadButtonHandle) -> tuple[str, bytes]:
+        """The uploaded file's name and bytes; viser's own copy is dropped (up to 50 MB per button)."""
+        upload = handle.value
+        impl = getattr(handle, "_impl", None)
+        if impl is not None and hasattr(impl, "value"):
+            impl.value = viser.UploadedFile(name=upload.name, content=b"")
+        if not upload.content:
+            raise UploadError(f"{export.safe_stem(upload.name, 'the upload')} is empty")
+        return upload.name, upload.content
+
     def on_photo(self, event: viser.GuiEvent) -> None:
         t0 = time.perf_counter()
-        upload = self.panels.input.photo.value
-        rgb, notes = decode_image(upload.content, export.safe_stem(upload.name, "upload"))
+        name, content = self._take(self.panels.input.photo)
+        rgb, notes = decode_image(content, export.safe_stem(name, "upload"))
         decoded = time.perf_counter() - t0
-        sample, shrunk = fit_for_models(Sample(name=export.safe_stem(upload.name, "upload"), rgb=rgb))
+        sample, shrunk = fit_for_models(Sample(name=export.safe_stem(name, "upload"), rgb=rgb))
         self.state.set_input(sample, source="upload", notes=notes + shrunk, original_size=rgb.shape[:2])
         self.request_run(t0=t0, extra={"decode": decoded})
 
@@ -171,21 +188,21 @@ class Tab:
         self.request_run()
 
     def on_mask(self, event: viser.GuiEvent) -> None:
-        upload = self.panels.input.mask.value
+        name, content = self._take(self.panels.input.mask)
         sample, original = self._with_current("mask")
-        mask = match_size(decode_mask(upload.content, export.safe_stem(upload.name, "mask")), sample.size, "mask", original)
+        mask = match_size(decode_mask(content, export.safe_stem(name, "mask")), sample.size, "mask", original)
         self._replace_input(mask=mask)
 
     def on_depth(self, event: viser.GuiEvent) -> None:
-        upload = self.panels.input.depth.value
+        name, content = self._take(self.panels.input.depth)
         sample, original = self._with_current("depth map")
-        depth = match_size(decode_depth(upload.content, export.safe_stem(upload.name, "depth")), sample.size, "depth map", original)
+        depth = match_size(decode_depth(content, export.safe_stem(name, "depth")), sample.size, "depth map", original)
         self._replace_input(depth=depth)
 
     def on_intrinsics(self, event: viser.GuiEvent) -> None:
-        upload = self.panels.input.intrinsics_file.value
+        name, content = self._take(self.panels.input.intrinsics_file)
         sample, original = self._with_current("intrinsics")
-        K, size = parse_intrinsics(upload.content, export.safe_stem(upload.name, "intrinsics"))
+        K, size = parse_intrinsics(content, export.safe_stem(name, "intrinsics"))
         h, w = sample.size
         base = size or original  # without a size in the file, K belongs to the photo as uploaded
         if tuple(base) != (h, w):
@@ -241,7 +258,8 @@ class Tab:
         def on_progress(stage: str, done: dict[str, float]) -> None:
             note.title = f"Running: {stage}"
             note.body = _seconds(done) or "…"
-            progress_bar.value = 100.0 * min(len(done), len(EXPECTED_STAGES)) / (len(EXPECTED_STAGES) + 1)
+            step = STEP_OF.get(stage, len(done))
+            progress_bar.value = 100.0 * min(step, len(EXPECTED_STAGES)) / (len(EXPECTED_STAGES) + 1)
 
         def job() -> RunResult:
             with self.state.lock:
@@ -266,10 +284,11 @@ class Tab:
         except CancelledError:
             note.remove()
             return None
-        except Exception as error:
+        except Exception as error:  # noqa: BLE001 - the tab reports it and keeps its last good run
+            log.exception("tab %s: run failed", self.state.tab_id)
             note.title, note.body, note.loading, note.color = "Run failed", f"{type(error).__name__}: {error}", False, "red"
             note.with_close_button = True
-            raise
+            return None
         timings = dict(extra or {})
         if started[0]:
             timings["queue"] = max(0.0, started[0] - t0 - sum(timings.values()))
@@ -281,9 +300,13 @@ class Tab:
         """Put a finished run on screen: clouds first (the latency that matters), then panels and the log."""
         with self._draw_lock:
             with self.state.lock:
-                if self.state.closed or (self.state.result is not None and result.index < self.state.result.index):
-                    return
-                self.state.result = result
+                stale = self.state.closed or (self.state.result is not None and result.index < self.state.result.index)
+                if not stale:
+                    self.state.result = result
+            if stale:
+                if note is not None:
+                    note.remove()
+                return
             timings = {**(timings or {}), **result.timings}
             start = time.perf_counter()
             if clouds is None:
@@ -297,18 +320,23 @@ class Tab:
             self.client.flush()
             timings["clouds"] = time.perf_counter() - start
             total = time.perf_counter() - t0 if t0 is not None else None
-            if not self._camera_set:
+            if not self._camera_set and self._camera_ready():
                 self.reset_camera()
-        start = time.perf_counter()
-        self._update_panels(result, cloud_notes, drawn)
-        if self._auto_spacing:
-            self.panels.view.spacing.value = min(self.state.view.spacing, self.panels.view.spacing.max)
-        timings["panels"] = time.perf_counter() - start
-        start = time.perf_counter()
-        self.recording.log_run(result, clouds)
-        timings["rerun"] = time.perf_counter() - start
+        with self._panel_lock:
+            if self.state.result is result:  # else a newer run was drawn meanwhile and owns the panels
+                start = time.perf_counter()
+                self._update_panels(result, cloud_notes, drawn)
+                if self._auto_spacing:
+                    self.panels.view.spacing.value = min(self.state.view.spacing, self.panels.view.spacing.max)
+                timings["panels"] = time.perf_counter() - start
+            start = time.perf_counter()
+            self.recording.log_run(result, clouds)
+            timings["rerun"] = time.perf_counter() - start
         if total is not None:
             self.last_timing = {"to_clouds": total, **timings}
+        h, w = result.layers.input_size
+        log.info("tab %s showed run %d (%dx%d): %s", self.state.tab_id, result.index, w, h,
+                 json.dumps({k: round(v, 4) for k, v in (self.last_timing if total is not None else timings).items()}))
         self.panels.input.progress.value = 100.0
         if note is not None:
             head = f"Clouds in {total:.2f} s" if total is not None else "Done"
@@ -384,13 +412,23 @@ class Tab:
         finally:
             self._draw_lock.release()
 
+    def _camera_ready(self) -> bool:
+        """Whether the browser has reported its camera (a view set before that is overwritten)."""
+        state = getattr(self.client.camera, "_state", None)
+        return state is None or getattr(state, "update_timestamp", 1.0) != 0.0
+
+    def _on_camera(self, camera: Any) -> None:
+        if not self._camera_set and self.clouds:
+            self._guarded(lambda: self.reset_camera())()
+
     def reset_camera(self) -> None:
-        """Look at the clouds from behind and above their cameras (OpenCV frame, y down)."""
+        """Look at all the clouds from behind and above their cameras (OpenCV frame, y down)."""
         z = scene_centre(self.clouds)
-        spread = self.state.view.spacing * max(len(self.clouds) - 1, 0)
+        width = self.state.view.spacing * max(len(self.clouds), 1)
+        distance = 0.6 * width + 0.2 * z  # fits the row of clouds in viser's default field of view
         camera = self.client.camera
         camera.up_direction = (0.0, -1.0, 0.0)
-        camera.position = (0.0, -0.6 * z - 0.3 * spread, -0.4 * z - 0.9 * spread)
+        camera.position = (0.0, -0.3 * distance, z - 0.95 * distance)
         camera.look_at = (0.0, 0.0, z)
         self._camera_set = True
 

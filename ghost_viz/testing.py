@@ -26,6 +26,23 @@ CHROMIUM_FLAGS = [
 ]  # fmt: skip
 
 
+# Fraction of the 3D canvas that is drawn (not the white background), sampled every 4th pixel.
+CANVAS_DRAWN_JS = """() => {
+  const c = [...document.querySelectorAll('canvas')].sort((a, b) => b.width*b.height - a.width*a.height)[0];
+  const t = document.createElement('canvas'); t.width = c.width; t.height = c.height;
+  const g = t.getContext('2d'); g.drawImage(c, 0, 0);
+  const d = g.getImageData(0, 0, c.width, c.height).data;
+  let drawn = 0;
+  for (let i = 0; i < d.length; i += 16) if (d[i+3] > 0 && (d[i] < 235 || d[i+1] < 235 || d[i+2] < 235)) drawn++;
+  return drawn / (d.length / 16);
+}"""
+
+
+def close_webgl_warning(page) -> None:
+    """Dismiss viser's "Software WebGL rendering detected" notice (headless Chromium renders in software)."""
+    page.add_style_tag(content="#webgl-software-rendering { display: none !important; }")
+
+
 def random_engine(folder: str | Path) -> Engine:
     """GHOST-lite and mono-lite with random weights written under ``folder`` (about a second)."""
     from ghost.checkpoint import init_weights
@@ -37,7 +54,8 @@ def random_engine(folder: str | Path) -> Engine:
         init_weights(folder / "ghost", size="lite")
     if not (folder / "mono" / "config.json").is_file():
         save_mono(folder / "mono", MonoLite(MonoLiteConfig()), {"trained": False, "note": "random, for tests"})
-    return Engine(GhostPipeline.from_pretrained(folder / "ghost"), MonoLiteDepth(folder / "mono"), depth_name="mono-lite (random)")
+    pipeline = GhostPipeline.from_pretrained(folder / "ghost")
+    return Engine(pipeline, MonoLiteDepth(folder / "mono"), depth_name="mono-lite (random)")
 
 
 def default_or_random_engine(folder: str | Path, depth: str = "mono-lite") -> tuple[Engine, str]:
@@ -107,9 +125,9 @@ def wait_http(url: str, timeout: float = 15.0) -> None:
         try:
             urllib.request.urlopen(url, timeout=2).close()
             return
-        except OSError:
+        except OSError as error:
             if time.time() > deadline:
-                raise TimeoutError(f"{url} never answered")
+                raise TimeoutError(f"{url} never answered") from error
             time.sleep(0.1)
 
 

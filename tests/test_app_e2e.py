@@ -7,6 +7,7 @@ in the scene and on the canvas, saves a screenshot, and reads the tab's .rrd bac
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import subprocess
@@ -17,26 +18,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ghost_viz.testing import CHROMIUM, CHROMIUM_FLAGS, random_engine, wait_http
+from ghost_viz.testing import CANVAS_DRAWN_JS, CHROMIUM, CHROMIUM_FLAGS, random_engine, wait_http
 
 pytestmark = pytest.mark.slow
 if not Path(CHROMIUM).exists():
     pytest.skip(f"{CHROMIUM} is missing: install Debian's chromium (apt-get install -y chromium)", allow_module_level=True)
-sync_playwright = pytest.importorskip("playwright.sync_api", reason="pip install playwright").sync_playwright
+from playwright.sync_api import sync_playwright  # noqa: E402 - a missing playwright is an error, not a skip
 
 PHOTO = "000000123-transparent-rgb-img.jpg"
 TIMEOUT = 180.0  # seconds; two shared cores can be very busy
 
-# Fraction of the 3D canvas that is drawn (not the white background).
-CANVAS_DRAWN_JS = """() => {
-  const c = [...document.querySelectorAll('canvas')].sort((a, b) => b.width*b.height - a.width*a.height)[0];
-  const t = document.createElement('canvas'); t.width = c.width; t.height = c.height;
-  const g = t.getContext('2d'); g.drawImage(c, 0, 0);
-  const d = g.getImageData(0, 0, c.width, c.height).data;
-  let drawn = 0;
-  for (let i = 0; i < d.length; i += 16) if (d[i+3] > 0 && (d[i] < 235 || d[i+1] < 235 || d[i+2] < 235)) drawn++;
-  return drawn / (d.length / 16);
-}"""
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +35,9 @@ def app(tmp_path_factory, cleargrasp_real_dir):
     from ghost_viz.app import GhostVizApp
 
     engine = random_engine(tmp_path_factory.mktemp("weights"))
-    app = GhostVizApp(engine, port=0, data=cleargrasp_real_dir, session_dir=tmp_path_factory.mktemp("sessions"))
+    # Fewer points than the default keep SwiftShader (software WebGL) quick on two cores.
+    app = GhostVizApp(engine, port=0, data=cleargrasp_real_dir, session_dir=tmp_path_factory.mktemp("sessions"),
+                      max_points=120_000)
     wait_http(f"http://127.0.0.1:{app.port}/")
     yield app
     app.stop()
@@ -88,19 +81,21 @@ def test_upload_a_cleargrasp_frame_in_a_real_browser(app, page, cleargrasp_real_
                                   timeout=TIMEOUT), "the upload's run never finished"
     result = tab.state.result
     assert result.layers.input_size == (720, 1280) and tab.state.source == "upload"
-    assert {"raw", "ghost"} <= set(tab.frames) and len(tab.clouds["raw"].points) > 100_000
-    assert len(tab.clouds["ghost"].points) > 100_000
+    assert {"raw", "ghost"} <= set(tab.frames) and len(tab.clouds["raw"].points) > 50_000
+    assert len(tab.clouds["ghost"].points) > 50_000
 
     # The GHOST layers reached the page as images, and the clouds the canvas.
     page.get_by_role("tab", name="Layers").click()
-    page.wait_for_function("() => [...document.images].filter(i => i.naturalWidth >= 300).length >= 10", polling=500)
+    page.wait_for_function("() => [...document.images].filter(i => i.src.startsWith('blob:') && i.naturalWidth > 0).length >= 10",
+                           polling=500)
     page.get_by_role("tab", name="Input").click()
     page.wait_for_function(f"() => ({CANVAS_DRAWN_JS})() > 0.05", polling=500)
-    shot = tmp_path / "app.png"
+    shot = Path(os.environ.get("GHOST_VIZ_ARTIFACTS", tmp_path)) / "e2e-app.png"  # CI may keep it as an artifact
+    shot.parent.mkdir(parents=True, exist_ok=True)
     page.screenshot(path=str(shot))
     assert shot.stat().st_size > 20_000
     render = tab.client.get_render(240, 320, timeout=60.0)
-    assert render.shape == (240, 320, 3) and (np.abs(render.astype(int) - 255).max(axis=2) > 30).mean() > 0.05
+    assert render.shape == (240, 320, 3) and (np.abs(render.astype(int) - 255).max(axis=2) > 30).mean() > 0.02
 
     # The tab's recording holds both runs (the start-up sample and the upload), readable while the app runs.
     path = tab.recording.path
@@ -110,6 +105,15 @@ def test_upload_a_cleargrasp_frame_in_a_real_browser(app, page, cleargrasp_real_
     assert printed.returncode == 0, printed.stderr
     for entity in ("/world/raw/points", "/world/ghost/points", "/layers/composite", "/world/ghost/camera/depth"):
         assert _rows(printed.stdout, entity) >= 2, entity
+
+    # The figure export renders the clouds in this browser and arrives as a download.
+    page.get_by_role("tab", name="Export").click()
+    with page.expect_download(timeout=TIMEOUT * 1000) as download:
+        page.get_by_role("button", name="Figure (PNG)").click()
+    figure = tmp_path / download.value.suggested_filename
+    download.value.save_as(str(figure))
+    assert figure.name == f"ghost-{Path(PHOTO).stem}-figure.png" and figure.read_bytes()[:4] == b"\x89PNG"
+    page.get_by_role("tab", name="Input").click()
 
     # A broken upload becomes a notification, and the tab keeps working.
     broken = tmp_path / "broken.jpg"

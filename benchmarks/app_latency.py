@@ -1,0 +1,226 @@
+"""App latency and memory: ghost-viz in its own process, driven by headless Chromium (Playwright).
+
+1. Latency: one tab uploads a 640x480 photo ``--repeats`` times through the upload button. The server
+   logs, per run, the seconds from the upload's last byte (viser hands the assembled file to the
+   handler) to both point clouds being in the tab's scene (queued and flushed to the browser), split by
+   stage; the table shows the median of each.
+2. Memory: three more tabs each upload a 1280x720 photo, so four tabs each hold a 1280x720 run; the
+   server process's peak resident memory (VmHWM) is read from /proc.
+3. ``--screenshots DIR`` saves docs/app-*.png screenshots of a tab (3D view, layers, metrics, debug) and
+   the figure its Export tab downloads (app-figure.png).
+
+    python benchmarks/app_latency.py [--repeats 5] [--json PATH] [--screenshots docs]
+
+Models: the embedded default (assets/weights) when it is on disk; otherwise random weights of the same
+architectures, which cost the same time (the table says which). Photos: ClearGrasp real frames
+(shared/data/cleargrasp-sample), which also give the ground truth shown in the screenshots.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import cv2
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from ghost_viz.testing import CANVAS_DRAWN_JS, CHROMIUM, CHROMIUM_FLAGS, close_webgl_warning, wait_http  # noqa: E402
+
+SHARED = Path(os.environ.get("GHOST_SHARED_DATA", ROOT.parent / "shared" / "data"))
+CLEARGRASP = SHARED / "cleargrasp-sample"
+PHOTOS = [CLEARGRASP / "real-val" / "d435" / f"{n}-transparent-rgb-img.jpg" for n in ("000000080", "000000123")]
+SHOWN = re.compile(r"tab (\d+) showed run (\d+) \((\d+)x(\d+)\): (\{.*\})")
+STAGE_ORDER = ("decode", "queue", "backbone", "transdino", "transdecomp", "dafnet", "geosemtransnet", "depth_raw",
+               "depth_ghost", "metrics", "clouds")  # fmt: skip
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _weights_flags(folder: Path) -> tuple[list[str], str]:
+    ghost_default = ROOT / "assets" / "weights" / "ghost-lite" / "manifest.json"
+    mono_default = ROOT / "assets" / "weights" / "mono-lite" / "config.json"
+    flags, notes = [], []
+    if not ghost_default.is_file():
+        from ghost.checkpoint import init_weights
+
+        init_weights(folder / "ghost", size="lite")
+        flags += ["--weights", str(folder / "ghost")]
+        notes.append("GHOST-lite random weights (the embedded default is not on disk yet)")
+    if not mono_default.is_file():
+        from ghost.downstream.mono import MonoLite, MonoLiteConfig, save_mono
+
+        save_mono(folder / "mono", MonoLite(MonoLiteConfig()), {"trained": False})
+        flags += ["--depth", f"mono-lite:{folder / 'mono'}"]
+        notes.append("mono-lite random weights")
+    return flags, "; ".join(notes) or "embedded default (GHOST-lite + mono-lite)"
+
+
+class Server:
+    """``ghost-viz`` in a subprocess; its log lines are collected by a reader thread."""
+
+    def __init__(self, flags: list[str], session_dir: Path) -> None:
+        self.port = _free_port()
+        command = [sys.executable, "-m", "ghost_viz.app", "--port", str(self.port), "--session-dir", str(session_dir), *flags]
+        env = dict(os.environ, PYTHONPATH=str(ROOT))
+        self.process = subprocess.Popen(command, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.lines: list[str] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+        deadline = time.time() + 300
+        while not any("GHOST-Viz: http://" in line for line in self.lines):
+            if self.process.poll() is not None or time.time() > deadline:
+                raise RuntimeError("ghost-viz did not start:\n" + "".join(self.lines[-30:]))
+            time.sleep(0.2)
+        self.url = f"http://127.0.0.1:{self.port}/"
+        wait_http(self.url)
+
+    def _read(self) -> None:
+        for line in self.process.stdout:
+            self.lines.append(line)
+
+    def runs(self) -> list[dict]:
+        out = []
+        for line in list(self.lines):
+            m = SHOWN.search(line)
+            if m:
+                out.append({"tab": int(m[1]), "run": int(m[2]), "size": (int(m[4]), int(m[3])), "timings": json.loads(m[5])})
+        return out
+
+    def wait_runs(self, count: int, timeout: float = 600) -> list[dict]:
+        deadline = time.time() + timeout
+        while len(self.runs()) < count:
+            if time.time() > deadline or self.process.poll() is not None:
+                raise RuntimeError(f"expected {count} runs, saw {len(self.runs())}:\n" + "".join(self.lines[-20:]))
+            time.sleep(0.2)
+        return self.runs()
+
+    def peak_rss_mb(self) -> tuple[float, float]:
+        status = Path(f"/proc/{self.process.pid}/status").read_text()
+        fields = dict(line.split(":", 1) for line in status.splitlines() if ":" in line)
+        values = {k: int(fields[k].split()[0]) / 1024 for k in ("VmHWM", "VmRSS")}
+        return values["VmHWM"], values["VmRSS"]
+
+    def stop(self) -> None:
+        self.process.terminate()
+        try:
+            self.process.wait(20)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+
+
+def _photo(path: Path, size: tuple[int, int], out: Path) -> Path:
+    image = cv2.imread(str(path))
+    image = cv2.resize(image, size, interpolation=cv2.INTER_AREA) if (image.shape[1], image.shape[0]) != size else image
+    cv2.imwrite(str(out), image, [cv2.IMWRITE_JPEG_QUALITY, 92])
+    return out
+
+
+def _upload(page, path: Path) -> None:
+    button = page.get_by_role("button", name="Upload photo")
+    button.locator("xpath=preceding-sibling::input[@type='file']").set_input_files(str(path))
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--repeats", type=int, default=5, help="640x480 uploads to time (median reported)")
+    parser.add_argument("--json", type=Path, default=None, help="write the numbers here")
+    parser.add_argument("--screenshots", type=Path, default=None, help="save app-*.png screenshots into this folder")
+    args = parser.parse_args()
+    if not Path(CHROMIUM).exists():
+        print(f"{CHROMIUM} is missing: apt-get install -y chromium", file=sys.stderr)
+        return 2
+    from playwright.sync_api import sync_playwright
+
+    with tempfile.TemporaryDirectory(prefix="ghost-viz-bench-") as tmp:
+        tmp = Path(tmp)
+        flags, models = _weights_flags(tmp)
+        if CLEARGRASP.is_dir():
+            flags += ["--data", str(CLEARGRASP)]
+        small = [_photo(p, (640, 480), tmp / f"small{i}.jpg") for i, p in enumerate(PHOTOS)]
+        large = [_photo(p, (1280, 720), tmp / f"large{i}.jpg") for i, p in enumerate(PHOTOS)]
+        server = Server(flags, tmp / "sessions")
+        try:
+            with sync_playwright() as p:
+                browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_FLAGS)
+                pages = []
+
+                def open_tab():
+                    page = browser.new_context(viewport={"width": 1400, "height": 900}).new_page()
+                    page.set_default_timeout(600_000)
+                    page.goto(server.url)
+                    page.get_by_role("button", name="Upload photo").wait_for()
+                    pages.append(page)
+                    return page
+
+                first = open_tab()
+                server.wait_runs(1)  # the start-up sample, shown on connect
+                if args.screenshots:
+                    _screenshots(first, args.screenshots)
+                for i in range(args.repeats):
+                    _upload(first, small[i % 2])
+                    server.wait_runs(2 + i)
+                latency = [r for r in server.runs() if "to_clouds" in r["timings"] and r["size"] == (480, 640)]
+                done = len(server.runs())
+                for _ in range(3):
+                    open_tab()
+                server.wait_runs(done + 3)  # each new tab shows the start-up sample
+                done = len(server.runs())
+                for i, page in enumerate(pages):
+                    _upload(page, large[i % 2])
+                server.wait_runs(done + 4)
+                peak, current = server.peak_rss_mb()
+                browser.close()
+        finally:
+            server.stop()
+
+    stages = {k: statistics.median(r["timings"].get(k, 0.0) for r in latency) for k in STAGE_ORDER}
+    total = statistics.median(r["timings"]["to_clouds"] for r in latency)
+    report = {"models": models, "latency_640x480_s": total, "stages_s": stages, "runs": len(latency),
+              "peak_rss_4x1280x720_mb": peak, "rss_after_mb": current}  # fmt: skip
+    print(f"models: {models}")
+    print(f"640x480 upload -> both clouds in the scene, median of {len(latency)}: {total:.3f} s (target <= 1.5 s)")
+    print("| stage | median s |\n|---|---|")
+    for k, v in stages.items():
+        print(f"| {k} | {v:.3f} |")
+    print(f"server peak RSS with four tabs each holding a 1280x720 run: {peak:.0f} MB (target <= 3072 MB); now {current:.0f} MB")
+    if args.json:
+        args.json.write_text(json.dumps(report, indent=2) + "\n")
+    return 0
+
+
+def _screenshots(page, folder: Path) -> None:
+    """The first tab as it opens (the start-up ClearGrasp frame with ground truth): 3D, layers, metrics."""
+    folder.mkdir(parents=True, exist_ok=True)
+    close_webgl_warning(page)
+    page.wait_for_function(f"() => ({CANVAS_DRAWN_JS})() > 0.05", polling=500)
+    time.sleep(3)  # let the browser decode the frustum textures
+    page.screenshot(path=str(folder / "app-3d.png"))
+    for tab, name in (("Layers", "app-layers.png"), ("Metrics", "app-metrics.png"), ("Debug", "app-debug.png")):
+        page.get_by_role("tab", name=tab).click()
+        time.sleep(1.5)
+        page.screenshot(path=str(folder / name))
+    page.get_by_role("tab", name="Export").click()
+    with page.expect_download(timeout=120_000) as download:
+        page.get_by_role("button", name="Figure (PNG)").click()
+    download.value.save_as(str(folder / "app-figure.png"))
+    page.get_by_role("tab", name="Input").click()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
