@@ -22,6 +22,7 @@ import viser
 from ghost.checkpoint import CheckpointError
 from ghost.data import Sample, open_dataset
 from ghost.downstream import available_depth_models
+from ghost.downstream.common import add_depth_model_arguments, depth_model_options
 
 from ghost_viz.engine import Engine
 from ghost_viz.inputs import fit_for_models
@@ -153,9 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--host", default="127.0.0.1", help="address to bind (default: loopback only)")
     parser.add_argument("--port", type=int, default=8080, help="port (viser tries the next ones when it is taken)")
     parser.add_argument("--weights", default=None, help="GHOST weights directory (default: the embedded GHOST-lite)")
-    parser.add_argument("--depth", default=DEFAULT_DEPTH,
-                        help=f"downstream depth model, NAME or NAME:ARG (default: {DEFAULT_DEPTH}); "
-                             f"registered: {', '.join(available_depth_models())}")
+    add_depth_model_arguments(parser, default=DEFAULT_DEPTH)
     parser.add_argument("--data", default=None, help="a dataset folder to pick frames from (any layout open_dataset reads)")
     parser.add_argument("--session-dir", default="ghost-viz-sessions", help="where each tab's .rrd recording goes")
     return parser
@@ -168,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
         log.warning("binding %s: anyone who can reach it can use this app and its files (viser has no "
                     "authentication); prefer the default 127.0.0.1 with `ssh -L 8080:127.0.0.1:8080`", args.host)
     try:
-        engine = Engine.load(args.weights, args.depth)
+        engine = Engine.load(args.weights, args.depth, **depth_model_options(args))
     except CheckpointError as error:
         print(f"ghost-viz: {error}", file=sys.stderr)
         return 2

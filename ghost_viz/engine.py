@@ -73,10 +73,10 @@ class Engine:
         self.model_predicts_K: bool | None = None  # learnt from the first K-less call
 
     @classmethod
-    def load(cls, weights: str | None, depth: str) -> Engine:
+    def load(cls, weights: str | None, depth: str, **depth_options) -> Engine:
         """Load the GHOST weights (None = the embedded default) and the depth model named ``depth``."""
         pipeline = GhostPipeline.from_pretrained(weights)
-        return cls(pipeline, get_depth_model(depth), depth_name=depth)
+        return cls(pipeline, get_depth_model(depth, **depth_options), depth_name=depth)
 
     def _predict(self, rgb: np.ndarray, K: np.ndarray | None, key: str) -> DepthPrediction:
         prediction = self.depth_model.predict(rgb, K=K, key=key)
