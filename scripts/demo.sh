@@ -1,4 +1,5 @@
 #!/usr/bin/env bash
-# Set up the environment (first run only) and run GHOST on the bundled sample with the embedded weights.
+# Set up the environment (first run only) and serve the GHOST-Viz app on the embedded default
+# (GHOST-lite + mono-lite), opened on the bundled samples: http://127.0.0.1:8080/. Extra arguments go to ghost-viz.
 source "$(dirname "$0")/env.sh"
-exec ghost run assets/samples/rgb-imgs/*-rgb.jpg --out out/demo "$@"
+exec ghost-viz "$@"
