@@ -1,10 +1,11 @@
-"""Per-stage latency of the GHOST pipeline at 256x256, batch 1, for lite and full, fp32 and bf16.
+"""Per-stage latency of the GHOST pipeline at 256x256, batch 1, for lite and full, fp32 and bf16
+(and the embedded weights at the size they were trained at).
 
 Each stage's FLOPs (torch's FlopCounterMode) and this machine's measured matmul throughput are printed
 beside its time, so the table shows how far each stage is from the floor (FLOPs / throughput). The peak
 memory of a 1280x720 photo through the full pipeline is measured in a fresh subprocess.
 
-    python benchmarks/pipeline_speed.py [--repeats 20] [--json PATH]
+    python benchmarks/pipeline_speed.py [--repeats 20] [--threads N] [--json PATH]
 
 Full-size weights are random (a DINOv3 ViT-S/16 and ResNet-34 of the real shapes): speed does not
 depend on the values.
@@ -14,7 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
+import os
 import subprocess
 import sys
 import tempfile
@@ -25,10 +26,9 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from ghost.checkpoint import init_weights
+from ghost.checkpoint import default_weights_dir, init_weights
 from ghost.pipeline import GhostPipeline
 
-SIZE = 256
 STAGES = ("backbone", "transdino", "transdecomp", "dafnet", "geosemtransnet")
 
 
@@ -43,9 +43,10 @@ def matmul_gflops(dtype: torch.dtype, n: int = 2048, repeats: int = 10) -> float
 
 
 def stage_calls(pipeline: GhostPipeline):
-    """Each stage as a zero-argument callable on fixed 256x256 inputs (the pipeline's own networks)."""
-    image = torch.rand(1, 3, SIZE, SIZE)
-    mask = (torch.rand(1, 1, SIZE, SIZE) > 0.5).float()
+    """Each stage as a zero-argument callable on fixed inputs at the pipeline's model size."""
+    h, w = pipeline.model_size
+    image = torch.rand(1, 3, h, w)
+    mask = (torch.rand(1, 1, h, w) > 0.5).float()
     with torch.inference_mode():
         features = pipeline.backbone(image)
         alpha, foreground = pipeline.networks["transdecomp"](image, mask)
@@ -80,15 +81,15 @@ def count_flops(call) -> int:
 
 
 def end_to_end(pipeline: GhostPipeline, repeats: int) -> float:
-    """The whole pipeline call on a 256x256 image (includes resizing and NumPy conversion)."""
-    rgb = np.random.default_rng(0).random((SIZE, SIZE, 3), dtype=np.float32)
-    for _ in range(3):
-        pipeline(rgb)
+    """The whole pipeline call on an image of the model size (includes resizing and NumPy conversion)."""
+    rgb = np.random.default_rng(0).random((*pipeline.model_size, 3), dtype=np.float32)
     times = []
-    for _ in range(repeats):
+    for i in range(repeats + 3):
+        pipeline.clear_cache()  # time the networks, not the reuse of an identical earlier run
         start = time.perf_counter()
         pipeline(rgb)
-        times.append(time.perf_counter() - start)
+        if i >= 3:
+            times.append(time.perf_counter() - start)
     return float(np.median(times))
 
 
@@ -96,30 +97,42 @@ def peak_memory_child(weights: str) -> None:
     """Run in a subprocess: one 1280x720 photo through the pipeline; print peak RSS in MiB."""
     pipeline = GhostPipeline.from_pretrained(weights)
     pipeline(np.random.default_rng(0).random((720, 1280, 3), dtype=np.float32))
-    print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+    # VmHWM, not getrusage: Linux carries ru_maxrss across exec, so a child would report its parent's peak.
+    status = Path("/proc/self/status").read_text()
+    peak_kib = next(int(line.split()[1]) for line in status.splitlines() if line.startswith("VmHWM:"))
+    print(peak_kib / 1024)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's, one per core)")
+    parser.add_argument("--sizes", nargs="+", default=["lite", "full"], choices=["lite", "full"])
     parser.add_argument("--json", type=Path, help="write the numbers as JSON")
     parser.add_argument("--peak-memory-child", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     if args.peak_memory_child:
         peak_memory_child(args.peak_memory_child)
         return
 
     torch.manual_seed(0)
     throughput = {"fp32": matmul_gflops(torch.float32), "bf16": matmul_gflops(torch.bfloat16)}
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
+    load = os.getloadavg()[0]
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} CPUs, load average {load:.1f} at start")
     print(f"matmul throughput (2048^3): fp32 {throughput['fp32']:.0f} GFLOP/s, bf16 {throughput['bf16']:.0f} GFLOP/s\n")
-    results: dict = {"matmul_gflops": throughput}
-    header = f"| size | dtype | {' | '.join(STAGES)} | total (sum) | pipeline call |"
+    results: dict = {"matmul_gflops": throughput, "threads": torch.get_num_threads(), "load_average": load}
+    header = f"| weights | dtype | {' | '.join(STAGES)} | total (sum) | pipeline call |"
     print(header)
     print("|" + "---|" * (header.count("|") - 1))
     with tempfile.TemporaryDirectory() as tmp:
-        for size in ("lite", "full"):
-            weights = init_weights(Path(tmp) / size, size=size)
+        runs = {size: init_weights(Path(tmp) / size, size=size) for size in args.sizes}
+        labels = {size: f"{size} @ 256x256" for size in args.sizes}
+        if (default_weights_dir() / "manifest.json").is_file():
+            h, w = GhostPipeline.from_pretrained().model_size
+            runs["embedded"], labels["embedded"] = default_weights_dir(), f"embedded GHOST-lite @ {w}x{h}"
+        for size, weights in runs.items():
             pipeline = GhostPipeline.from_pretrained(weights)
             calls = stage_calls(pipeline)
             flops = {name: count_flops(call) for name, call in calls.items()}
@@ -133,24 +146,23 @@ def main() -> None:
                     for s in STAGES
                 ]
                 total = sum(times.values())
-                print(f"| {size} | {dtype} | {' | '.join(cells)} | {total * 1000:.1f} ms | {total_call * 1000:.1f} ms |")
+                print(f"| {labels[size]} | {dtype} | {' | '.join(cells)} | {total * 1000:.1f} ms | {total_call * 1000:.1f} ms |")
                 results.setdefault(size, {})[dtype] = {
                     "total_s": total_call,
                     "stages_s": times,
                     "stage_gflops": {k: v / 1e9 for k, v in flops.items()},
                 }
         peaks = {}
-        for size in ("lite", "full"):
+        for size in args.sizes:
+            threads = ["--threads", str(args.threads)] if args.threads else []
             out = subprocess.run(
-                [sys.executable, __file__, "--peak-memory-child", str(Path(tmp) / size)],
+                [sys.executable, __file__, "--peak-memory-child", str(Path(tmp) / size), *threads],
                 capture_output=True, text=True, check=True,
             )
             peaks[size] = float(out.stdout.strip().splitlines()[-1])
             results[size]["peak_rss_mib_1280x720"] = peaks[size]
-    print(
-        f"\npeak RSS of one 1280x720 photo through the pipeline (whole process, fp32): "
-        f"lite {peaks['lite']:.0f} MiB, full {peaks['full']:.0f} MiB"
-    )
+    sizes = ", ".join(f"{size} {peak:.0f} MiB" for size, peak in peaks.items())
+    print(f"\npeak RSS of one 1280x720 photo through the pipeline (whole process, fp32): {sizes}")
     if args.json:
         args.json.write_text(json.dumps(results, indent=2) + "\n")
 

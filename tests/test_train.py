@@ -13,7 +13,7 @@ from ghost.train.loop import TrainConfig, cosine_lr, train
 from ghost.train.stages import TransDecompTask
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "synth-v1" / "train"
-SIZE = (64, 64)
+SIZE = (32, 32)
 
 pytestmark = pytest.mark.skipif(not DATA.is_dir(), reason=f"needs synth-v1 at {DATA}")
 
@@ -67,3 +67,22 @@ def test_resume_continues_bit_exactly(frames, tmp_path):
     assert a.keys() == b.keys()
     for key in a:
         assert torch.equal(a[key], b[key]), key
+
+
+def test_mono_lite_loads_the_shipped_weights_and_scales_with_the_focal_length():
+    import numpy as np
+
+    from ghost.downstream import get_depth_model
+    from ghost.downstream.mono import DEFAULT_WEIGHTS_DIR
+
+    if not (DEFAULT_WEIGHTS_DIR / "model.safetensors").is_file():
+        pytest.skip(f"no mono-lite weights at {DEFAULT_WEIGHTS_DIR}")
+    model = get_depth_model("mono-lite")
+    rgb = np.random.default_rng(0).random((90, 160, 3), dtype=np.float32)  # 16:9, height not a multiple of 32
+    K = np.array([[140.0, 0, 80], [0, 140.0, 45], [0, 0, 1]])
+    near = model.predict(rgb, K=K)
+    far = model.predict(rgb, K=np.diag([2.0, 2.0, 1.0]) @ K)
+    assert near.metric and near.depth.shape == (90, 160)
+    assert np.all(np.isfinite(near.depth)) and np.all(near.depth > 0)
+    # The canonical camera: the same picture taken with twice the focal length is twice as far away.
+    np.testing.assert_allclose(far.depth, 2 * near.depth, rtol=1e-5)

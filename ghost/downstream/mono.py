@@ -198,8 +198,11 @@ class MonoLiteDepth:
 
     name = "mono-lite"
 
-    def __init__(self, weights: str | Path | None = None, *, threads: int | None = None) -> None:
+    def __init__(self, weights: str | Path | None = None, *, threads: int | None = None, metric: bool = True) -> None:
         self.weights = Path(weights) if weights else DEFAULT_WEIGHTS_DIR
+        # metric=False reports the same depth as relative, so that `ghost eval` fits scale and shift
+        # to the ground truth: a diagnostic that removes the monocular scale ambiguity.
+        self.metric = metric
         self.model, self.info = load_mono(self.weights)
         if threads is not None:
             torch.set_num_threads(threads)
@@ -218,4 +221,4 @@ class MonoLiteDepth:
         log_depth = self.model(x)[:, :, :mh]
         depth = log_depth.exp() * focal_scale(None if K is None else np.asarray(K, dtype=np.float64), w, cfg.canonical_fx)
         depth = F.interpolate(depth, size=(h, w), mode="bilinear", align_corners=False)[0, 0]
-        return DepthPrediction(depth=depth.numpy().astype(np.float32), K=None, confidence=None, metric=True)
+        return DepthPrediction(depth=depth.numpy().astype(np.float32), K=None, confidence=None, metric=self.metric)

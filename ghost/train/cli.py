@@ -53,6 +53,10 @@ def add_train_arguments(subparsers: argparse._SubParsersAction) -> None:
         p.add_argument("--cache", type=Path, default=DEFAULT_CACHE, help="decoded-dataset cache folder")
         p.add_argument("--val-limit", type=int, help="validate on the first N frames only")
         p.add_argument("--rerun", type=Path, help="also log the validation curves to this .rrd recording")
+        if stage == "mono":
+            p.add_argument("--init", type=Path, help="start from this mono-lite weights directory (fine-tuning)")
+            p.add_argument("--object-weight", type=float, default=1.0,
+                           help="loss weight of the painted objects' pixels relative to the rest")
         if stage != "mono":
             p.add_argument("--backbone", type=Path,
                            help="a trained transdino run folder: its frozen backbone (and, for --inputs predicted, its masks)")
@@ -71,6 +75,8 @@ def add_train_arguments(subparsers: argparse._SubParsersAction) -> None:
     exp = stages.add_parser("export", help="write a run's stage weights from its latest checkpoint (e.g. an interrupted run)")
     exp.add_argument("stage", choices=STAGES)
     exp.add_argument("--run", type=Path, required=True, help="the run folder (holding checkpoint/)")
+    exp.add_argument("--resolution", type=_size, default=(96, 128), metavar="WxH",
+                     help="the run's training resolution (sets mono-lite's input width; default 128x96)")
     exp.set_defaults(handler=cmd_export)
     asm = stages.add_parser("assemble", help="build a GHOST weights directory from per-stage run folders")
     for stage in STAGES[:4]:
@@ -86,6 +92,10 @@ def add_train_arguments(subparsers: argparse._SubParsersAction) -> None:
     ev.add_argument("--ablate", action="store_true")
     ev.add_argument("--limit", type=int)
     ev.add_argument("--threads", type=int)
+    ev.add_argument("--gt-mask", action="store_true",
+                    help="give the pipeline each frame's ground-truth mask (TransDINO replaced by the truth)")
+    ev.add_argument("--relative", action="store_true",
+                    help="score mono-lite as a relative model (scale and shift fitted to the ground truth)")
     ev.add_argument("--out", type=Path, required=True)
     ev.set_defaults(handler=cmd_eval)
 
@@ -142,6 +152,13 @@ def cmd_train(args: argparse.Namespace) -> int:
         "lr": [args.lr, args.lr_min],
         "bf16": args.bf16,
     }
+    # The options that make this run differ from the paper's recipe, so the weights say how they were made.
+    for option in ("inputs", "bce_weight", "opaque_weight", "object_weight"):
+        if hasattr(args, option):
+            provenance[option] = getattr(args, option)
+    for option in ("init", "backbone", "transdecomp_run", "dafnet_run"):
+        if getattr(args, option, None) is not None:
+            provenance[option] = str(getattr(args, option))
     task.export(args.out, provenance)
     log(f"done: {summary['step']} steps in {summary['wall_time_s']:.0f} s; weights in {args.out}")
     return 0
@@ -151,7 +168,12 @@ def _make_task(args, train_cache, val_cache):
     if args.stage == "mono":
         from ghost.train.mono_task import MonoTask
 
-        return MonoTask(train_cache, val_cache, args.resolution, val_limit=args.val_limit)
+        task = MonoTask(train_cache, val_cache, args.resolution, val_limit=args.val_limit, object_weight=args.object_weight)
+        if args.init is not None:
+            from ghost.downstream.mono import load_mono
+
+            task.model.load_state_dict(load_mono(args.init)[0].state_dict())
+        return task
     from ghost.train import stages
 
     return stages.make_task(args, train_cache, val_cache)
@@ -197,8 +219,16 @@ def cmd_eval(args: argparse.Namespace) -> int:
     pipeline = GhostPipeline(backbone, networks, model_size=size, trained=manifest["provenance"].get("trained", False),
                              manifest=manifest)
     options = {"weights": args.depth_weights} if args.depth_weights else {}
+    if args.relative:
+        options["metric"] = False
     depth_model = get_depth_model(args.depth, **options)
-    evaluate(args.data, depth_model, pipeline, args.out, ablate=args.ablate, limit=args.limit)
+    data = args.data
+    if args.gt_mask:
+        from ghost.data import open_dataset
+
+        pipeline = _GivenMaskPipeline(pipeline)
+        data = _GivenMaskFrames(open_dataset(args.data), pipeline)
+    evaluate(data, depth_model, pipeline, args.out, ablate=args.ablate, limit=args.limit)
     print((args.out / "summary.md").read_text())
     stages_path = args.out / "stages.json"
     if stages_path.is_file():
@@ -222,13 +252,15 @@ def cmd_export(args: argparse.Namespace) -> int:
         if name == "backbone":
             from ghost.backbones import LiteBackbone
 
-            widths = tuple(state[f"stages.{i}.0.0.weight"].shape[0] for i in range(len({k.split('.')[1] for k in state if k.startswith('stages.')})))
+            # Stage i starts with conv_bn_act(c_in, widths[i]): its first weight's out-channels are the width.
+            n_stages = len({k.split(".")[1] for k in state if k.startswith("stages.")})
+            widths = tuple(state[f"stages.{i}.0.0.weight"].shape[0] for i in range(n_stages))
             module = LiteBackbone(dim=state["heads.0.weight"].shape[0], widths=widths)
             config = BackboneSpec(module.dim, widths)
         elif name == "mono":
             from ghost.downstream.mono import MonoLite, MonoLiteConfig, save_mono
 
-            module = MonoLite(MonoLiteConfig(input_width=scalars.get("resolution", [96, 128])[1]))
+            module = MonoLite(MonoLiteConfig(input_width=args.resolution[1]))
             module.load_state_dict(state)
             save_mono(args.run / "mono-lite", module, {"trained": True, "steps": scalars["step"], "wall_time_s": scalars["wall_time_s"],
                                                        "seed": scalars["config"]["seed"], "note": "exported from a checkpoint"})
@@ -246,3 +278,29 @@ def cmd_export(args: argparse.Namespace) -> int:
         save_run_stage(args.run, name, module, provenance, config)
         print(f"wrote {args.run / (name + '.safetensors')} (step {scalars['step']})")
     return 0
+
+
+class _GivenMaskPipeline:
+    """The pipeline with the current frame's ground-truth mask passed in (set by _GivenMaskFrames)."""
+
+    def __init__(self, pipeline) -> None:
+        self.pipeline, self.mask = pipeline, None
+        self.trained = pipeline.trained
+
+    def __call__(self, rgb, **kwargs):
+        return self.pipeline(rgb, mask=self.mask, **kwargs)
+
+
+class _GivenMaskFrames:
+    def __init__(self, frames, pipeline: _GivenMaskPipeline) -> None:
+        self.frames, self.pipeline = frames, pipeline
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, index):
+        if isinstance(index, slice):
+            return _GivenMaskFrames(self.frames[index], self.pipeline)
+        sample = self.frames[index]
+        self.pipeline.mask = sample.mask
+        return sample

@@ -16,19 +16,23 @@ from ghost.train.cache import decode
 
 
 def gradient_matching(error: torch.Tensor, valid: torch.Tensor, scales: int = 4) -> torch.Tensor:
+    """``valid`` may be a weight map (object pixels weigh more); pairs weigh the product of their two weights."""
     total = error.new_zeros(())
     for s in range(scales):
         step = 2**s
         e, v = error[..., ::step, ::step], valid[..., ::step, ::step]
-        gx = (e[..., :, 1:] - e[..., :, :-1]).abs() * (v[..., :, 1:] * v[..., :, :-1])
-        gy = (e[..., 1:, :] - e[..., :-1, :]).abs() * (v[..., 1:, :] * v[..., :-1, :])
+        gx = (e[..., :, 1:] - e[..., :, :-1]).abs() * (v[..., :, 1:] * v[..., :, :-1]).sqrt()
+        gy = (e[..., 1:, :] - e[..., :-1, :]).abs() * (v[..., 1:, :] * v[..., :-1, :]).sqrt()
         total = total + (gx.sum() + gy.sum()) / v.sum().clamp(min=1)
     return total / scales
 
 
-def mono_loss(log_pred: torch.Tensor, depth: torch.Tensor, scale: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
-    """``depth`` metric (0 = invalid); ``scale`` (B,) metric / canonical."""
+def mono_loss(log_pred: torch.Tensor, depth: torch.Tensor, scale: torch.Tensor,
+              weight: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+    """``depth`` metric (0 = invalid); ``scale`` (B,) metric / canonical; ``weight`` optional per-pixel weights."""
     valid = (depth > 1e-3).float()
+    if weight is not None:
+        valid = valid * weight
     target = torch.log(depth.clamp(min=1e-3) / scale.view(-1, 1, 1, 1))
     error = (log_pred.float() - target) * valid
     n = valid.sum().clamp(min=1)
@@ -41,7 +45,8 @@ def mono_loss(log_pred: torch.Tensor, depth: torch.Tensor, scale: torch.Tensor) 
 
 class MonoTask:
     def __init__(self, train: dict[str, torch.Tensor], val: dict[str, torch.Tensor], size: tuple[int, int],
-                 config: MonoLiteConfig | None = None, *, min_crop: float = 0.6, val_limit: int | None = None) -> None:
+                 config: MonoLiteConfig | None = None, *, min_crop: float = 0.6, val_limit: int | None = None,
+                 object_weight: float = 1.0) -> None:
         self.config = config or MonoLiteConfig(input_width=size[1])
         self.model = MonoLite(self.config)
         self.trainable = {"mono": self.model}
@@ -51,16 +56,22 @@ class MonoTask:
         self.images = torch.cat([train["opaque_rgb"], train["background"]])
         self.depths = torch.cat([train["depth"], train["background_depth"]])
         self.K = torch.cat([train["K"], train["K"]])
+        # Where the painted objects are (none in the backgrounds): object_weight > 1 makes the few
+        # object pixels count, so the network learns that an object stands in front of the table
+        # instead of spending its capacity on the table and the wall.
+        self.object_weight = object_weight
+        self.masks = torch.cat([train["mask"], torch.zeros_like(train["mask"])])
         self.num_items = self.images.shape[0]
         n = val["rgb"].shape[0] if val_limit is None else min(val_limit, val["rgb"].shape[0])
         self.val = resize_batch({k: decode(k, v[:n]) for k, v in val.items() if k in ("rgb", "opaque_rgb", "depth", "mask", "K")}, size)
 
     def loss(self, indices, generator):
         batch = {"opaque_rgb": decode("opaque_rgb", self.images[indices]), "depth": decode("depth", self.depths[indices]),
-                 "K": self.K[indices]}
+                 "mask": decode("mask", self.masks[indices]), "K": self.K[indices]}
         batch = augment_batch(batch, self.size, generator, min_crop=self.min_crop)
         scale = focal_scale(batch["K"], self.size[1], self.config.canonical_fx)
-        return mono_loss(self.model(batch["opaque_rgb"]), batch["depth"], scale)
+        weight = 1 + (self.object_weight - 1) * batch["mask"] if self.object_weight != 1 else None
+        return mono_loss(self.model(batch["opaque_rgb"]), batch["depth"], scale, weight)
 
     def predict(self, rgb: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
         scale = focal_scale(K, rgb.shape[-1], self.config.canonical_fx)
@@ -83,4 +94,5 @@ class MonoTask:
         from ghost.downstream.mono import save_mono
 
         params = sum(p.numel() for p in self.model.parameters())
-        save_mono(out / "mono-lite", self.model, {**provenance, "parameters": params, "loss": "L1 + SI + gradient matching on log canonical depth"})
+        save_mono(out / "mono-lite", self.model, {**provenance, "parameters": params, "object_weight": self.object_weight,
+                                                  "loss": "L1 + SI + gradient matching on log canonical depth"})
