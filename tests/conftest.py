@@ -8,13 +8,26 @@ from pathlib import Path
 import pytest
 import torch
 
-SHARED_DATA = Path(os.environ.get("GHOST_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+def _find_shared_data() -> Path:
+    """GHOST_SHARED_DATA, else the workplace's shared/data beside this checkout, else /work/shared/data."""
+    if "GHOST_SHARED_DATA" in os.environ:
+        return Path(os.environ["GHOST_SHARED_DATA"])
+    candidates = [Path(__file__).resolve().parents[2] / "shared" / "data", Path("/work/shared/data")]
+    return next((c for c in candidates if c.is_dir()), candidates[0])
+
+
+SHARED_DATA = _find_shared_data()
+# CI sets this: there a missing dataset is a failure, not a silently skipped test.
+REQUIRE_SHARED_DATA = os.environ.get("GHOST_REQUIRE_SHARED_DATA") == "1"
 
 
 def _shared(relative: str) -> Path:
     path = SHARED_DATA / relative
     if not path.exists():
-        pytest.skip(f"shared data not found: {path} (set GHOST_SHARED_DATA)")
+        message = f"shared data not found: {path} (set GHOST_SHARED_DATA)"
+        if REQUIRE_SHARED_DATA:
+            pytest.fail(message)
+        pytest.skip(message)
     return path
 
 

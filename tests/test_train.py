@@ -2,20 +2,19 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
 import torch
+from conftest import REQUIRE_SHARED_DATA, SHARED_DATA
 
 from ghost.data import open_dataset
 from ghost.train.cache import encode_samples
 from ghost.train.loop import TrainConfig, cosine_lr, train
 from ghost.train.stages import TransDecompTask
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "synth-v1" / "train"
+DATA = SHARED_DATA / "synth-v1" / "train"
 SIZE = (32, 32)
 
-pytestmark = pytest.mark.skipif(not DATA.is_dir(), reason=f"needs synth-v1 at {DATA}")
+pytestmark = pytest.mark.skipif(not DATA.is_dir() and not REQUIRE_SHARED_DATA, reason=f"needs synth-v1 at {DATA}")
 
 
 @pytest.fixture(scope="module")
