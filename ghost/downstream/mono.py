@@ -149,17 +149,11 @@ def focal_scale(K: torch.Tensor | np.ndarray | None, width: int, canonical_fx: f
 
 
 def save_mono(root: str | Path, model: MonoLite, provenance: dict, *, dtype: torch.dtype | None = torch.float16) -> Path:
-    from safetensors.torch import save_file
+    from ghost.checkpoint import save_module
 
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
-    tensors = {}
-    for key, value in model.state_dict().items():
-        value = value.detach().cpu().contiguous()
-        if dtype is not None and value.is_floating_point():
-            value = value.to(dtype)
-        tensors[key] = value.clone()
-    save_file(tensors, str(root / "model.safetensors"))
+    save_module(model, root / "model.safetensors", dtype=dtype)
     info = {"format_version": FORMAT_VERSION, "config": dataclasses.asdict(model.config), "provenance": provenance}
     (root / "config.json").write_text(json.dumps(info, indent=2) + "\n")
     return root
