@@ -124,9 +124,12 @@ class Server:
             self.process.kill()
 
 
-def _photo(path: Path, size: tuple[int, int], out: Path) -> Path:
+def _photo(path: Path, size: tuple[int, int], out: Path, variant: int = 0) -> Path:
     image = cv2.imread(str(path))
     image = cv2.resize(image, size, interpolation=cv2.INTER_AREA) if (image.shape[1], image.shape[0]) != size else image
+    # A distinct corner per variant: the pipeline reuses the stages of an identical earlier image, and
+    # the latency must time the networks, not that cache.
+    image[:8, :8] = (37 * variant) % 256
     cv2.imwrite(str(out), image, [cv2.IMWRITE_JPEG_QUALITY, 92])
     return out
 
@@ -152,7 +155,7 @@ def main() -> int:
         flags, models = _weights_flags(tmp)
         if CLEARGRASP.is_dir():
             flags += ["--data", str(CLEARGRASP)]
-        small = [_photo(p, (640, 480), tmp / f"small{i}.jpg") for i, p in enumerate(PHOTOS)]
+        small = [_photo(PHOTOS[i % len(PHOTOS)], (640, 480), tmp / f"small{i}.jpg", variant=i) for i in range(args.repeats)]
         large = [_photo(p, (1280, 720), tmp / f"large{i}.jpg") for i, p in enumerate(PHOTOS)]
         server = Server(flags, tmp / "sessions")
         try:
@@ -173,7 +176,7 @@ def main() -> int:
                 if args.screenshots:
                     _screenshots(first, args.screenshots)
                 for i in range(args.repeats):
-                    _upload(first, small[i % 2])
+                    _upload(first, small[i])
                     server.wait_runs(2 + i)
                 latency = [r for r in server.runs() if "to_clouds" in r["timings"] and r["size"] == (480, 640)]
                 done = len(server.runs())
