@@ -79,6 +79,7 @@ def evaluate(
     align: str = "scale_shift",
     normal_baseline: int | None = None,
     gt_normals: str = "stored",
+    gt_mask: bool = False,
     progress: bool = True,
 ) -> dict[str, dict[str, float]]:
     """Score ``depth_model`` on each frame's raw and GHOST images; write the files; return the summary.
@@ -95,6 +96,8 @@ def evaluate(
             predictions). synth-v1 stores Mitsuba's interpolated shading normals, which round off the
             faces of boxes and bottles (the true depth scores a median of about 21 degrees against them
             inside the glass, 5 degrees outside); ``"depth"`` removes that floor.
+        gt_mask: give the pipeline each frame's ground-truth mask (TransDINO replaced by the truth),
+            to see how much of the result the segmentation costs.
         progress: show a progress bar on stderr.
     """
     if align not in ALIGNMENTS:
@@ -120,7 +123,7 @@ def evaluate(
             name = sample.name
             scored, stage_scores = evaluate_frame(
                 sample, depth_model, pipeline, ablate=ablate, align=align,
-                normal_baseline=normal_baseline, gt_normals=gt_normals,
+                normal_baseline=normal_baseline, gt_normals=gt_normals, gt_mask=gt_mask,
             )  # fmt: skip
         except Exception as error:  # one bad frame must not end a long evaluation
             failures.append((name, f"{type(error).__name__}: {error}"))
@@ -141,6 +144,8 @@ def evaluate(
         f"{n_scored} of {len(frames)} frames scored; alignment: {align} (non-metric models only); "
         f"reference normals: {gt_normals}."
     ]
+    if gt_mask:
+        notes.append("GHOST was given each frame's ground-truth mask (TransDINO replaced by the truth).")
     notes += [f"Skipped {name}: {reason}" for name, reason in failures]
     if pipeline is not None and not getattr(pipeline, "trained", True):
         notes.append("The GHOST weights are untrained (random): the GHOST rows are meaningless.")
@@ -164,6 +169,7 @@ def evaluate_frame(
     align: str = "scale_shift",
     normal_baseline: int | None = None,
     gt_normals: str = "stored",
+    gt_mask: bool = False,
 ) -> tuple[dict[str, tuple[dict[str, float], float, float]], dict[str, dict[str, float]]]:
     """One frame: {row: (metrics, scale, shift)} and {stage: metrics} (see ``evaluate``)."""
     missing = [f for f in ("rgb", "depth", "mask", "K") if getattr(sample, f) is None]
@@ -177,10 +183,11 @@ def evaluate_frame(
     images = {"raw": sample.rgb}
     layers = None
     if pipeline is not None:
-        layers = pipeline(sample.rgb)
+        mask = sample.mask if gt_mask else None
+        layers = pipeline(sample.rgb, mask=mask)
         images["ghost"] = layers.composite
         if ablate:
-            images.update({row: pipeline(sample.rgb, skip=skip).composite for row, skip in ABLATIONS.items()})
+            images.update({row: pipeline(sample.rgb, mask=mask, skip=skip).composite for row, skip in ABLATIONS.items()})
     if sample.opaque_rgb is not None:
         images["opaque"] = sample.opaque_rgb
     scored = {}
@@ -302,6 +309,8 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
                         help="fit of relative depth to the ground truth (metric models are never aligned)")  # fmt: skip
     parser.add_argument("--gt-normals", choices=GT_NORMALS, default="stored",
                         help="reference normals: the dataset's (stored) or derived from its depth (depth)")  # fmt: skip
+    parser.add_argument("--gt-mask", action="store_true",
+                        help="give GHOST each frame's ground-truth mask (TransDINO replaced by the truth)")  # fmt: skip
     parser.add_argument("--limit", type=int, help="score only the first N frames")
     parser.add_argument("--out", type=Path, required=True, help="output folder for summary.* and frames.csv")
 
@@ -324,7 +333,7 @@ def run_eval_command(args: argparse.Namespace) -> int:
         summary = evaluate(
             args.data, depth_model, pipeline, args.out,
             ablate=args.ablate, limit=args.limit, align=getattr(args, "align", "scale_shift"),
-            gt_normals=getattr(args, "gt_normals", "stored"),
+            gt_normals=getattr(args, "gt_normals", "stored"), gt_mask=getattr(args, "gt_mask", False),
         )  # fmt: skip
     except (FileNotFoundError, ValueError) as error:
         print(f"ghost eval: {error}", file=sys.stderr)

@@ -131,8 +131,9 @@ def test_arguments():
 
 def test_command_with_a_real_untrained_pipeline(synth_val_dir, frames, tmp_path, capsys):
     """The real GhostPipeline with random lite weights, through the command entry the CLI calls."""
-    checkpoint = pytest.importorskip("ghost.checkpoint", reason="the pipeline is not importable yet")
-    weights = checkpoint.init_weights(tmp_path / "weights", size="lite")
+    from ghost.checkpoint import init_weights
+
+    weights = init_weights(tmp_path / "weights", size="lite")
     write_maps(tmp_path / "depth", frames[:1])
     args = argparse.Namespace(
         data=synth_val_dir, depth=f"file:{tmp_path / 'depth'}", weights=weights, ablate=False,
@@ -156,3 +157,21 @@ def test_depth_derived_reference_normals_remove_the_floor(synth_val_dir, frames,
     assert "reference normals: depth" in (tmp_path / "derived" / "summary.md").read_text()
     with pytest.raises(ValueError, match="gt_normals"):
         evaluate(synth_val_dir, model, None, tmp_path / "bad", limit=1, progress=False, gt_normals="magic")
+
+
+def test_ground_truth_mask_replaces_transdino(synth_val_dir, frames, tmp_path):
+    """--gt-mask: the real pipeline gets each frame's true mask, so its segmentation scores exactly 1."""
+    from ghost.checkpoint import init_weights
+
+    write_maps(tmp_path / "depth", frames[:2], ablate=True)
+    parser = argparse.ArgumentParser()
+    add_eval_arguments(parser)
+    args = parser.parse_args([
+        "--data", str(synth_val_dir), "--depth", f"file:{tmp_path / 'depth'}", "--limit", "2", "--ablate",
+        "--weights", str(init_weights(tmp_path / "weights", size="lite")), "--gt-mask", "--out", str(tmp_path / "eval"),
+    ])  # fmt: skip
+    assert run_eval_command(args) == 0
+    stages = json.loads((tmp_path / "eval" / "stages.json").read_text())
+    assert stages["transdino"]["miou"] == 1.0
+    assert "ground-truth mask" in (tmp_path / "eval" / "summary.md").read_text()
+

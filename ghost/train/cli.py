@@ -84,20 +84,6 @@ def add_train_arguments(subparsers: argparse._SubParsersAction) -> None:
     asm.add_argument("--out", type=Path, required=True)
     asm.add_argument("--fp16", action="store_true", help="store the weights as float16")
     asm.set_defaults(handler=cmd_assemble)
-    ev = stages.add_parser("eval", help="`ghost eval` with the networks run at the manifest's model_size")
-    ev.add_argument("--weights", type=Path, help="GHOST weights directory (default: the embedded GHOST-lite)")
-    ev.add_argument("--data", type=Path, required=True)
-    ev.add_argument("--depth", default="mono-lite")
-    ev.add_argument("--depth-weights", type=Path)
-    ev.add_argument("--ablate", action="store_true")
-    ev.add_argument("--limit", type=int)
-    ev.add_argument("--threads", type=int)
-    ev.add_argument("--gt-mask", action="store_true",
-                    help="give the pipeline each frame's ground-truth mask (TransDINO replaced by the truth)")
-    ev.add_argument("--relative", action="store_true",
-                    help="score mono-lite as a relative model (scale and shift fitted to the ground truth)")
-    ev.add_argument("--out", type=Path, required=True)
-    ev.set_defaults(handler=cmd_eval)
 
 
 def _load_caches(paths: list[Path], size: tuple[int, int], cache: Path):
@@ -203,39 +189,6 @@ def cmd_assemble(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_eval(args: argparse.Namespace) -> int:
-    """Like `ghost eval`, but the pipeline runs at the resolution the lite stages were trained at."""
-    import torch
-
-    from ghost.checkpoint import default_weights_dir, load_stages
-    from ghost.downstream import get_depth_model
-    from ghost.evaluate import evaluate
-    from ghost.pipeline import MODEL_SIZE, GhostPipeline
-
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    backbone, networks, manifest = load_stages(args.weights or default_weights_dir())
-    size = tuple(manifest.get("model_size", MODEL_SIZE))
-    pipeline = GhostPipeline(backbone, networks, model_size=size, trained=manifest["provenance"].get("trained", False),
-                             manifest=manifest)
-    options = {"weights": args.depth_weights} if args.depth_weights else {}
-    if args.relative:
-        options["metric"] = False
-    depth_model = get_depth_model(args.depth, **options)
-    data = args.data
-    if args.gt_mask:
-        from ghost.data import open_dataset
-
-        pipeline = _GivenMaskPipeline(pipeline)
-        data = _GivenMaskFrames(open_dataset(args.data), pipeline)
-    evaluate(data, depth_model, pipeline, args.out, ablate=args.ablate, limit=args.limit)
-    print((args.out / "summary.md").read_text())
-    stages_path = args.out / "stages.json"
-    if stages_path.is_file():
-        print(stages_path.read_text())
-    return 0
-
-
 def cmd_export(args: argparse.Namespace) -> int:
     """Export OUT/checkpoint as if the run had ended there (its provenance says so)."""
     from safetensors.torch import load_file
@@ -278,29 +231,3 @@ def cmd_export(args: argparse.Namespace) -> int:
         save_run_stage(args.run, name, module, provenance, config)
         print(f"wrote {args.run / (name + '.safetensors')} (step {scalars['step']})")
     return 0
-
-
-class _GivenMaskPipeline:
-    """The pipeline with the current frame's ground-truth mask passed in (set by _GivenMaskFrames)."""
-
-    def __init__(self, pipeline) -> None:
-        self.pipeline, self.mask = pipeline, None
-        self.trained = pipeline.trained
-
-    def __call__(self, rgb, **kwargs):
-        return self.pipeline(rgb, mask=self.mask, **kwargs)
-
-
-class _GivenMaskFrames:
-    def __init__(self, frames, pipeline: _GivenMaskPipeline) -> None:
-        self.frames, self.pipeline = frames, pipeline
-
-    def __len__(self) -> int:
-        return len(self.frames)
-
-    def __getitem__(self, index):
-        if isinstance(index, slice):
-            return _GivenMaskFrames(self.frames[index], self.pipeline)
-        sample = self.frames[index]
-        self.pipeline.mask = sample.mask
-        return sample
