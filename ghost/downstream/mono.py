@@ -160,7 +160,7 @@ def save_mono(root: str | Path, model: MonoLite, provenance: dict, *, dtype: tor
 
 
 def load_mono(root: str | Path) -> tuple[MonoLite, dict]:
-    from safetensors.torch import load_file
+    from ghost.checkpoint import load_module
 
     root = Path(root)
     config_path, weights_path = root / "config.json", root / "model.safetensors"
@@ -174,11 +174,7 @@ def load_mono(root: str | Path) -> tuple[MonoLite, dict]:
     if info.get("format_version") != FORMAT_VERSION:
         raise ValueError(f"{config_path} has format_version {info.get('format_version')!r}; expected {FORMAT_VERSION}")
     model = MonoLite(MonoLiteConfig(**info["config"]))
-    own = model.state_dict()
-    tensors = load_file(str(weights_path))
-    if set(tensors) != set(own):
-        raise ValueError(f"{weights_path} does not fit MonoLite: missing {sorted(set(own) - set(tensors))[:5]}")
-    model.load_state_dict({k: v.to(own[k].dtype) for k, v in tensors.items()})
+    load_module(model, weights_path)  # checks every key and shape, naming the file and tensor at fault
     return model.eval(), info
 
 
