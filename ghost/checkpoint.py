@@ -170,8 +170,13 @@ def save_stages(
     networks: dict[str, nn.Module],
     provenance: dict[str, Any],
     dtype: torch.dtype | None = None,
+    model_size: tuple[int, int] | None = None,
 ) -> Path:
-    """Write a weights directory (manifest last, so a half-written directory never looks complete)."""
+    """Write a weights directory (manifest last, so a half-written directory never looks complete).
+
+    Args:
+        model_size: (H, W) the networks were trained at, when not the paper's 256x256.
+    """
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     hashes = {}
@@ -195,6 +200,8 @@ def save_stages(
         "provenance": provenance,
         "sha256": hashes,
     }
+    if model_size is not None:
+        manifest["model_size"] = [int(model_size[0]), int(model_size[1])]
     (root / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
     return root
 

@@ -96,12 +96,13 @@ def test_bf16_autocast_runs(tmp_path):
 
 
 def test_manifest_model_size_is_used(tmp_path):
-    import json
+    from ghost.checkpoint import load_stages, save_stages
 
-    root = init_weights(tmp_path / "w", size="lite")
-    manifest = json.loads((root / "manifest.json").read_text())
-    manifest["model_size"] = [128, 160]
-    (root / "manifest.json").write_text(json.dumps(manifest))
+    backbone, networks, manifest = load_stages(init_weights(tmp_path / "w", size="lite"))
+    root = save_stages(
+        tmp_path / "w128", size="lite", backbone_spec=manifest["backbone"], backbone=backbone,
+        networks=networks, provenance=manifest["provenance"], model_size=(128, 160),
+    )
     layers = GhostPipeline.from_pretrained(root)(np.random.default_rng(4).random((90, 120, 3), dtype=np.float32))
     assert layers.model_size == (128, 160)
     assert layers.composite.shape == (90, 120, 3)

@@ -359,8 +359,5 @@ def assemble(runs: dict[str, Path], out: Path, *, fp16: bool = False, model_size
         model_size = tuple(first.get("resolution", (256, 256)))
     root = save_stages(out, size="lite", backbone_spec={"kind": "lite", "dim": backbone.dim, "widths": list(backbone.widths)},
                        backbone=backbone, networks=networks, provenance=provenance,
-                       dtype=torch.float16 if fp16 else None)
-    manifest = json.loads((root / "manifest.json").read_text())
-    manifest["model_size"] = [int(model_size[0]), int(model_size[1])]
-    (root / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
+                       dtype=torch.float16 if fp16 else None, model_size=model_size)
     return root
