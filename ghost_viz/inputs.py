@@ -26,6 +26,7 @@ import numpy as np
 
 from ghost import geometry
 from ghost.data import Sample
+from ghost.data.io import clean_depth, depth_from_png16
 
 MAX_UPLOAD_BYTES = 50 * 2**20  # websockets already caps one message at 50 MB; a file gets the same
 MAX_DECODE_PIXELS = 50_000_000  # a 50-megapixel photo decodes to 600 MB of float32: refuse beyond
@@ -214,15 +215,14 @@ def decode_depth(data: bytes, name: str) -> np.ndarray:
         depth = _decode_exr(data, name)
         depth = depth if depth.ndim == 2 else depth[..., 0]
     else:
-        raw = _decode_raster(data, "png", name)
-        if raw.dtype != np.uint16 or raw.ndim != 2:
-            raise UploadError(f"{name}: a depth PNG must be single-channel 16-bit millimetres, got {raw.dtype} {raw.shape}")
-        depth = raw.astype(np.float32) / 1000.0
-    if depth.ndim != 2 or not np.issubdtype(depth.dtype, np.number):
-        raise UploadError(f"{name}: depth must be an (H, W) array of numbers, got {depth.dtype} {depth.shape}")
+        depth = _decode_raster(data, "png", name)
+    try:  # the library's rules for depth files, reported to the person who sent this one
+        if kind == "png":
+            depth = depth_from_png16(depth, name)
+        depth = clean_depth(depth, name)
+    except ValueError as error:
+        raise UploadError(str(error)) from error
     _check_pixels(depth.shape[1], depth.shape[0], name)
-    depth = depth.astype(np.float32)
-    depth[~np.isfinite(depth) | (depth < 0)] = 0.0
     return depth
 
 

@@ -115,13 +115,23 @@ def read_depth(path: str | Path) -> np.ndarray:
         raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         if raw is None:
             raise ValueError(f"cannot decode depth image {path}")
-        if raw.dtype != np.uint16 or raw.ndim != 2:
-            raise ValueError(f"depth PNG {path} must be single-channel 16-bit millimetres, got {raw.dtype} {raw.shape}")
-        depth = raw.astype(np.float32) / 1000.0
+        depth = depth_from_png16(raw, path)
     else:
         raise ValueError(f"unknown depth format {suffix!r} for {path}; expected one of {DEPTH_SUFFIXES}")
+    return clean_depth(depth, path)
+
+
+def depth_from_png16(raw: np.ndarray, source: str | Path) -> np.ndarray:
+    """A decoded depth PNG (uint16 millimetres) as float32 metres."""
+    if raw.dtype != np.uint16 or raw.ndim != 2:
+        raise ValueError(f"depth PNG {source} must be single-channel 16-bit millimetres, got {raw.dtype} {raw.shape}")
+    return raw.astype(np.float32) / 1000.0
+
+
+def clean_depth(depth: np.ndarray, source: str | Path) -> np.ndarray:
+    """Any decoded depth as float32 (H, W) metres with inf, NaN and negatives marked invalid (0)."""
     if depth.ndim != 2 or not np.issubdtype(depth.dtype, np.number):
-        raise ValueError(f"depth map {path} has shape {depth.shape} and type {depth.dtype}, expected (H, W) numbers")
+        raise ValueError(f"depth map {source} has shape {depth.shape} and type {depth.dtype}, expected (H, W) numbers")
     depth = depth.astype(np.float32)
     depth[~np.isfinite(depth) | (depth < 0)] = 0.0
     return depth
