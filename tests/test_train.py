@@ -85,3 +85,23 @@ def test_mono_lite_loads_the_shipped_weights_and_scales_with_the_focal_length():
     assert np.all(np.isfinite(near.depth)) and np.all(near.depth > 0)
     # The canonical camera: the same picture taken with twice the focal length is twice as far away.
     np.testing.assert_allclose(far.depth, 2 * near.depth, rtol=1e-5)
+
+
+def test_config_overrides_reach_the_network_and_survive_export(frames, tmp_path):
+    import argparse
+    import json
+
+    from ghost.train.cli import cmd_export
+
+    torch.manual_seed(0)
+    task = TransDecompTask(frames, frames, SIZE, upstream={}, config_overrides={"encoder_channels": [4, 8, 16, 32]})
+    assert task.net.config.encoder_channels == (4, 8, 16, 32)
+    train(task, _config(max_steps=2), tmp_path, progress=False, log=lambda _: None)
+
+    # An interrupted run is exported from its checkpoint with the overridden shapes, not the preset's.
+    cmd_export(argparse.Namespace(stage="transdecomp", run=tmp_path, resolution=SIZE))
+    saved = json.loads((tmp_path / "transdecomp.json").read_text())
+    assert saved["config"]["encoder_channels"] == [4, 8, 16, 32]
+
+    with pytest.raises(SystemExit, match="no field encoder_widths"):
+        TransDecompTask(frames, frames, SIZE, upstream={}, config_overrides={"encoder_widths": [4]})

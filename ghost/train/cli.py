@@ -28,6 +28,17 @@ def _size(text: str) -> tuple[int, int]:
     return h, w
 
 
+def _config_item(text: str) -> tuple[str, object]:
+    """'field=JSON' -> (field, value); a bare word that is not JSON stays a string."""
+    field, sep, value = text.partition("=")
+    if not sep or not field:
+        raise argparse.ArgumentTypeError(f"expected FIELD=VALUE such as decoder_convs=2, got {text!r}")
+    try:
+        return field, json.loads(value)
+    except json.JSONDecodeError:
+        return field, value
+
+
 def add_train_arguments(subparsers: argparse._SubParsersAction) -> None:
     train = subparsers.add_parser("train", help="train one GHOST stage or mono-lite; assemble the weights")
     stages = train.add_subparsers(dest="stage", required=True)
@@ -65,6 +76,10 @@ def add_train_arguments(subparsers: argparse._SubParsersAction) -> None:
             p.add_argument("--transdecomp-run", type=Path, help="a trained transdecomp run folder (alpha and F inputs)")
             p.add_argument("--dafnet-run", type=Path, help="a trained dafnet run folder (normals, for --inputs predicted)")
             p.add_argument("--init", type=Path, help="start from this run folder's weights (fine-tuning)")
+            p.add_argument("--config", type=_config_item, action="append", metavar="FIELD=JSON",
+                           help="override one field of the stage's preset config, e.g. resnet_depths=[2,2,2,2] (repeatable)")
+            p.add_argument("--min-crop", type=float, default=0.75,
+                           help="smallest random crop side, as a fraction of the frame (1 = no cropping)")
         if stage == "transdino":
             p.add_argument("--bce-weight", type=float, default=0.0,
                            help="weight of an extra binary cross-entropy term (0 = the paper's Dice + IoU)")
@@ -139,9 +154,11 @@ def cmd_train(args: argparse.Namespace) -> int:
         "bf16": args.bf16,
     }
     # The options that make this run differ from the paper's recipe, so the weights say how they were made.
-    for option in ("inputs", "bce_weight", "opaque_weight", "object_weight"):
+    for option in ("inputs", "bce_weight", "opaque_weight", "object_weight", "min_crop"):
         if hasattr(args, option):
             provenance[option] = getattr(args, option)
+    if getattr(args, "config", None):
+        provenance["config_overrides"] = dict(args.config)
     for option in ("init", "backbone", "transdecomp_run", "dafnet_run"):
         if getattr(args, option, None) is not None:
             provenance[option] = str(getattr(args, option))
@@ -222,7 +239,8 @@ def cmd_export(args: argparse.Namespace) -> int:
             from ghost.models.registry import build_network, preset_config
             from ghost.checkpoint import LITE_BACKBONE_DIM
 
-            module = build_network(name, preset_config(name, "lite", LITE_BACKBONE_DIM))
+            saved = scalars.get("networks", {}).get(name)  # older checkpoints: the lite preset
+            module = build_network(name, saved if saved is not None else preset_config(name, "lite", LITE_BACKBONE_DIM))
             config = module.config
         module.load_state_dict(state)
         provenance = {"trained": True, "stage": args.stage, "steps": scalars["step"], "wall_time_s": round(scalars["wall_time_s"], 1),

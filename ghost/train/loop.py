@@ -102,7 +102,9 @@ def save_checkpoint(folder: Path, task: Task, optimizer: torch.optim.Optimizer, 
     tmp = folder / "state.safetensors.tmp"
     save_file(tensors, str(tmp))
     tmp.replace(folder / "state.safetensors")
-    (folder / "state.json.tmp").write_text(json.dumps({**scalars, "param_groups": groups}, indent=2))
+    # The networks' configs, so `ghost train export` rebuilds the same shapes (presets may be overridden).
+    configs = {name: dataclasses.asdict(m.config) for name, m in task.trainable.items() if dataclasses.is_dataclass(getattr(m, "config", None))}
+    (folder / "state.json.tmp").write_text(json.dumps({**scalars, "param_groups": groups, "networks": configs}, indent=2))
     (folder / "state.json.tmp").replace(folder / "state.json")
 
 
@@ -118,6 +120,7 @@ def load_checkpoint(folder: Path, task: Task, optimizer: torch.optim.Optimizer) 
             _, index, name = key.split(".", 2)
             optim_state.setdefault(int(index), {})[name] = value
     optimizer.load_state_dict({"state": optim_state, "param_groups": scalars.pop("param_groups")})
+    scalars.pop("networks", None)
     torch.set_rng_state(tensors["rng.torch"])
     return scalars
 

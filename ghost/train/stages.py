@@ -76,7 +76,8 @@ class StageTask:
 
     def __init__(self, train: dict[str, torch.Tensor], val: dict[str, torch.Tensor], size: tuple[int, int],
                  *, upstream: dict[str, nn.Module], inputs: str = "gt", min_crop: float = 0.75,
-                 val_limit: int | None = None, net_size: str = "lite") -> None:
+                 val_limit: int | None = None, net_size: str = "lite",
+                 config_overrides: dict[str, Any] | None = None) -> None:
         self.train_data = {k: v for k, v in train.items() if k in FIELDS}
         n = val["rgb"].shape[0] if val_limit is None else min(val_limit, val["rgb"].shape[0])
         self.val = resize_batch({k: decode(k, v[:n]) for k, v in val.items() if k in FIELDS}, size)
@@ -86,7 +87,18 @@ class StageTask:
         self.inputs = inputs
         self.upstream = upstream
         self.net_size = net_size
+        self.config_overrides = dict(config_overrides or {})
         self.trainable: dict[str, nn.Module] = {}
+
+    def network_config(self, dino_dim: int) -> Any:
+        """The stage's preset with ``--config`` overrides (JSON lists become the configs' tuples)."""
+        preset = preset_config(self.stage, self.net_size, dino_dim)
+        fields = {f.name for f in dataclasses.fields(preset)}
+        unknown = sorted(set(self.config_overrides) - fields)
+        if unknown:
+            raise SystemExit(f"--config: {self.stage} has no field {', '.join(unknown)}; its fields: {', '.join(sorted(fields))}")
+        values = {k: tuple(v) if isinstance(v, list) else v for k, v in self.config_overrides.items()}
+        return dataclasses.replace(preset, **values)
 
     def batch(self, indices: torch.Tensor, generator: torch.Generator) -> dict[str, torch.Tensor]:
         raw = {k: decode(k, v[indices]) for k, v in self.train_data.items()}
@@ -139,7 +151,7 @@ class TransDINOTask(StageTask):
             self.backbone = self.upstream["backbone"]
         else:
             self.backbone = LiteBackbone(dim=LITE_BACKBONE_DIM).train()
-        self.net = build_network("transdino", preset_config("transdino", self.net_size, self.backbone.dim))
+        self.net = build_network("transdino", self.network_config(self.backbone.dim))
         self.trainable = {"transdino": self.net} if self.frozen_backbone else {"backbone": self.backbone, "transdino": self.net}
         self.bce_weight = bce_weight
 
@@ -185,7 +197,7 @@ class TransDecompTask(StageTask):
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
-        self.net = build_network("transdecomp", preset_config("transdecomp", self.net_size, LITE_BACKBONE_DIM))
+        self.net = build_network("transdecomp", self.network_config(LITE_BACKBONE_DIM))
         self.trainable = {"transdecomp": self.net}
 
     def loss(self, indices, generator):
@@ -221,7 +233,7 @@ class DAFNetTask(StageTask):
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
-        self.net = build_network("dafnet", preset_config("dafnet", self.net_size, self.upstream["backbone"].dim))
+        self.net = build_network("dafnet", self.network_config(self.upstream["backbone"].dim))
         self.trainable = {"dafnet": self.net}
 
     def _forward(self, b):
@@ -264,7 +276,7 @@ class GeoSemTransNetTask(StageTask):
 
     def __init__(self, *args, opaque_weight: float = 0.0, **kwargs) -> None:
         super().__init__(*args, **kwargs)
-        self.net = build_network("geosemtransnet", preset_config("geosemtransnet", self.net_size, self.upstream["backbone"].dim))
+        self.net = build_network("geosemtransnet", self.network_config(self.upstream["backbone"].dim))
         self.trainable = {"geosemtransnet": self.net}
         self.weights = losses.GeoSemTransNetLossWeights(opaque=opaque_weight)
 
@@ -326,7 +338,8 @@ def make_task(args, train_cache, val_cache) -> StageTask:
             flag = "--backbone" if name in ("backbone", "transdino") else f"--{name}-run"
             raise SystemExit(f"ghost train {args.stage} needs a trained {name}: pass {flag} RUN_FOLDER")
         upstream[name], _ = load_run_stage(run, name)
-    kwargs = dict(upstream=upstream, inputs=args.inputs, val_limit=args.val_limit, net_size=args.size)
+    kwargs = dict(upstream=upstream, inputs=args.inputs, val_limit=args.val_limit, net_size=args.size,
+                  config_overrides=dict(args.config or []), min_crop=args.min_crop)
     if args.stage == "geosemtransnet":
         kwargs["opaque_weight"] = args.opaque_weight
     if args.stage == "transdino":
