@@ -43,11 +43,12 @@ def matmul_gflops(dtype: torch.dtype, n: int = 2048, repeats: int = 10) -> float
 
 
 def stage_calls(pipeline: GhostPipeline):
-    """Each stage as a zero-argument callable on fixed inputs at the pipeline's model size."""
+    """Each stage as a zero-argument callable on fixed inputs at the pipeline's model size (call them
+    under bf16 autocast when ``pipeline.bf16``: its weights are bf16 then)."""
     h, w = pipeline.model_size
     image = torch.rand(1, 3, h, w)
     mask = (torch.rand(1, 1, h, w) > 0.5).float()
-    with torch.inference_mode():
+    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=pipeline.bf16):
         features = pipeline.backbone(image)
         alpha, foreground = pipeline.networks["transdecomp"](image, mask)
         normal, _ = pipeline.networks["dafnet"](image, mask, alpha, foreground, features)
@@ -133,13 +134,13 @@ def main() -> None:
             h, w = GhostPipeline.from_pretrained().model_size
             runs["embedded"], labels["embedded"] = default_weights_dir(), f"embedded GHOST-lite @ {w}x{h}"
         for size, weights in runs.items():
-            pipeline = GhostPipeline.from_pretrained(weights)
-            calls = stage_calls(pipeline)
-            flops = {name: count_flops(call) for name, call in calls.items()}
+            flops = None
             for dtype in ("fp32", "bf16"):
                 bf16 = dtype == "bf16"
+                pipeline = GhostPipeline.from_pretrained(weights, bf16=bf16)
+                calls = stage_calls(pipeline)
+                flops = flops or {name: count_flops(call) for name, call in calls.items()}
                 times = {name: time_call(call, bf16, args.repeats) for name, call in calls.items()}
-                pipeline.bf16 = bf16
                 total_call = end_to_end(pipeline, args.repeats)
                 cells = [
                     f"{times[s] * 1000:.1f} ms ({flops[s] / 1e9:.2f} GF, floor {flops[s] / throughput[dtype] / 1e6:.1f} ms)"

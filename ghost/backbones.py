@@ -85,13 +85,11 @@ class DINOv3Backbone(nn.Module):
         out = self.model(pixel_values=self.normalise(rgb), output_hidden_states=True)
         # transformers applies the final layer norm only to last_hidden_state; DINOv3's own dense heads
         # normalise every intermediate layer they read (get_intermediate_layers(norm=True)), so do we.
-        hidden = [self.model.norm(h) for h in out.hidden_states]
-
         def to_grid(tokens: torch.Tensor) -> torch.Tensor:
-            patches = tokens[:, self.num_prefix_tokens :]
+            patches = self.model.norm(tokens[:, self.num_prefix_tokens :])
             return patches.transpose(1, 2).reshape(tokens.shape[0], self.dim, gh, gw)
 
-        layers = tuple(to_grid(hidden[i]) for i in self.layer_indices)
+        layers = tuple(to_grid(out.hidden_states[i]) for i in self.layer_indices)
         return DinoFeatures(patch=layers[-1], layers=layers)
 
 

@@ -28,6 +28,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ghost.checkpoint import default_weights_dir, load_stages
+from ghost.inference import prepare_for_inference
 from ghost.layers import GhostLayers, Override
 
 MODEL_SIZE = (256, 256)
@@ -87,12 +88,12 @@ class GhostPipeline:
         manifest: dict | None = None,
         bf16: bool = False,
     ) -> None:
-        self.backbone = backbone.eval()
-        self.networks = {name: network.eval() for name, network in networks.items()}
+        self._bf16 = bool(bf16)
+        self.backbone = prepare_for_inference(backbone, bf16=self._bf16)
+        self.networks = {name: prepare_for_inference(network, bf16=self._bf16) for name, network in networks.items()}
         self.model_size = tuple(model_size)
         self.trained = trained
         self.manifest = manifest or {}
-        self.bf16 = bf16
         # stage name -> {key of the stage's inputs: its model-resolution outputs}, least recent first.
         # The networks are deterministic in eval mode, so equal inputs give equal outputs.
         self._cache: dict[str, OrderedDict] = {}
@@ -111,6 +112,12 @@ class GhostPipeline:
         # Weights trained below the paper's 256x256 (the lite ones, on a CPU) record their resolution.
         model_size = tuple(manifest.get("model_size", MODEL_SIZE))
         return cls(backbone, networks, model_size=model_size, trained=trained, manifest=manifest, bf16=bf16)
+
+    @property
+    def bf16(self) -> bool:
+        """Whether the stages run under bf16 autocast. Fixed at construction: the conv and linear
+        weights were cast to bf16 once then (``ghost.inference.prepare_for_inference``)."""
+        return self._bf16
 
     def clear_cache(self) -> None:
         """Forget the stage outputs of earlier runs (the next call runs every stage)."""

@@ -70,7 +70,9 @@ class DAFNetConfig:
     def preset(cls, size: Literal["lite", "full"], dino_dim: int | None = None) -> DAFNetConfig:
         """``lite``: CPU-sized, for the LiteBackbone (dim 64). ``full``: for DINOv3 ViT-S/16 (dim 384);
         the paper gives no DAF-Net widths, so MMSA takes the widths of the ResNet-34 it uses in
-        TransDINO (64..512) with ResNet-18 depths."""
+        TransDINO (64..512) with one residual block per stage, and the decoder stops widening at 128:
+        sized so that the full pipeline meets its 0.15 s budget on a 2-core CPU (bf16;
+        benchmarks/pipeline_speed.py). The deeper (2, 2, 2, 2) MMSA with a 256-wide F_4 costs 9 ms more."""
         if size == "lite":
             return cls(dino_dim=64 if dino_dim is None else dino_dim)
         if size == "full":
@@ -78,8 +80,8 @@ class DAFNetConfig:
                 dino_dim=384 if dino_dim is None else dino_dim,
                 dino_proj_dim=128,
                 mmsa_widths=(64, 128, 256, 512),
-                mmsa_blocks=(2, 2, 2, 2),
-                decoder_widths=(32, 64, 128, 256),
+                mmsa_blocks=(1, 1, 1, 1),
+                decoder_widths=(32, 64, 128, 128),
                 head_width=32,
                 se_reduction=16,  # the SE paper's default ratio
                 separable=False,

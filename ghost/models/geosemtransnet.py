@@ -73,18 +73,21 @@ class GeoSemTransNetConfig:
     @classmethod
     def preset(cls, size: Literal["lite", "full"], dino_dim: int | None = None) -> GeoSemTransNetConfig:
         """``lite``: CPU-sized, for the LiteBackbone (dim 64). ``full``: for DINOv3 ViT-S/16 (dim 384);
-        the paper gives no widths, so ``E_tex`` takes ResNet widths (64..512) and SPADE the 128-wide
-        shared activation of the SPADE paper."""
+        the paper gives no widths, so ``E_tex`` takes ResNet widths (64..512) with one residual block
+        per stage, and the SPADE decoder halves them on the way up (256..32) with a 64-wide shared
+        activation: sized so that the full pipeline meets its 0.15 s budget on a 2-core CPU (bf16;
+        benchmarks/pipeline_speed.py). The SPADE paper's 128-wide activation with a 512..64 decoder
+        costs 15 ms more."""
         if size == "lite":
             return cls(dino_dim=64 if dino_dim is None else dino_dim)
         if size == "full":
             return cls(
                 dino_dim=384 if dino_dim is None else dino_dim,
                 encoder_widths=(64, 128, 256, 512),
-                encoder_blocks=(1, 2, 2, 2),
+                encoder_blocks=(1, 1, 1, 1),
                 psi_groups=32,
-                decoder_widths=(512, 256, 128, 64),
-                spade_hidden=128,
+                decoder_widths=(256, 128, 64, 32),
+                spade_hidden=64,
                 head_width=32,
                 separable=False,
             )

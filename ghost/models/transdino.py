@@ -73,13 +73,16 @@ class TransDINOConfig:
 
     @classmethod
     def preset(cls, size: Literal["lite", "full"], dino_dim: int) -> TransDINOConfig:
-        """``full``: ResNet-34 and a decoder back to stride 1 (the paper's setting).
+        """``full``: ResNet-34 (the paper's encoder) and a decoder of two conv + BN blocks per stage
+        ending at stride 2, whose logits are upsampled bilinearly. The paper gives no decoder widths;
+        a sixth, full-resolution block adds 4 ms to a pipeline held to 0.15 s on a 2-core CPU
+        (benchmarks/pipeline_speed.py) and little to a mask that is thresholded anyway.
 
         ``lite``: the same architecture on a 4-stage, one-block-per-stage ResNet with widths
         (16, 32, 48, 64), a depthwise H and a decoder ending at stride 2, for a 2-core CPU.
         """
         if size == "full":
-            return cls(dino_dim=dino_dim)
+            return cls(dino_dim=dino_dim, decoder_channels=(256, 128, 64, 32, 16))
         if size == "lite":
             return cls(
                 dino_dim=dino_dim,

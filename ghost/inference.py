@@ -1,0 +1,69 @@
+"""Put loaded networks in the form this CPU runs fastest: BN folded, channels-last, bf16 weights for AMX.
+
+All three are layout and arithmetic choices made once at load time; the weights directory is
+unchanged and the outputs equal the unprepared network's up to float rounding (bf16's, with ``bf16``).
+Measured on the 2-core AVX-512 + AMX machine (docs/PERFORMANCE.md):
+- folding each eval-mode BatchNorm into the convolution before it removes one pass over every
+  feature map (the lite networks are bound by such small operations, not by FLOPs);
+- channels-last lets oneDNN pick its blocked convolution kernels instead of reordering every call;
+- casting the convolution and linear weights once removes autocast's per-call weight casts, which
+  took a quarter of the DINOv3 ViT-S/16 forward.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
+from transformers.models.resnet.modeling_resnet import ResNetConvLayer, ResNetShortCut
+
+# Layers whose weights autocast would cast to bf16 on every call (CPU's lower-precision op list).
+_CAST_ONCE = (nn.Conv1d, nn.Conv2d, nn.ConvTranspose2d, nn.Linear)
+# transformers' ResNet blocks apply `convolution` then `normalization` (TransDINO's encoder).
+_CONV_THEN_NORM = (ResNetConvLayer, ResNetShortCut)
+
+
+def _foldable(conv: nn.Module, norm: nn.Module) -> bool:
+    return (
+        type(conv) is nn.Conv2d
+        and type(norm) is nn.BatchNorm2d
+        and norm.track_running_stats
+        and norm.num_features == conv.out_channels
+    )
+
+
+def fold_batch_norms(module: nn.Module) -> nn.Module:
+    """Fold every eval-mode BatchNorm2d that directly follows a Conv2d into that conv, in place.
+
+    Only where the order is certain: adjacent entries of an ``nn.Sequential`` and transformers'
+    ResNet conv layers. The BatchNorm is replaced by ``nn.Identity``. ``module`` must be in eval mode.
+    """
+    if module.training:
+        raise ValueError("fold_batch_norms needs a module in eval mode (it uses the running statistics)")
+    for child in module.modules():
+        if isinstance(child, nn.Sequential):
+            for i in range(len(child) - 1):
+                if _foldable(child[i], child[i + 1]):
+                    child[i] = fuse_conv_bn_eval(child[i], child[i + 1])
+                    child[i + 1] = nn.Identity()
+        elif isinstance(child, _CONV_THEN_NORM) and _foldable(child.convolution, child.normalization):
+            child.convolution = fuse_conv_bn_eval(child.convolution, child.normalization)
+            child.normalization = nn.Identity()
+    return module
+
+
+def prepare_for_inference(module: nn.Module, *, bf16: bool) -> nn.Module:
+    """Eval mode, frozen, BatchNorms folded, channels-last; with ``bf16`` conv/linear weights in bf16.
+
+    With ``bf16`` the module must then run under ``torch.autocast("cpu", dtype=torch.bfloat16)``,
+    which casts activations to match; normalisation layers keep float32 parameters, as autocast
+    would use. Returns the same module, changed in place.
+    """
+    module.eval().requires_grad_(False)
+    fold_batch_norms(module)
+    module.to(memory_format=torch.channels_last)
+    if bf16:
+        for layer in module.modules():
+            if isinstance(layer, _CAST_ONCE):
+                layer.to(torch.bfloat16)
+    return module
