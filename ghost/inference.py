@@ -15,12 +15,13 @@ from __future__ import annotations
 import torch
 from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
-from transformers.models.resnet.modeling_resnet import ResNetConvLayer, ResNetShortCut
 
 # Layers whose weights autocast would cast to bf16 on every call (CPU's lower-precision op list).
 _CAST_ONCE = (nn.Conv1d, nn.Conv2d, nn.ConvTranspose2d, nn.Linear)
-# transformers' ResNet blocks apply `convolution` then `normalization` (TransDINO's encoder).
-_CONV_THEN_NORM = (ResNetConvLayer, ResNetShortCut)
+# transformers' ResNet blocks apply `convolution` then `normalization` (TransDINO's encoder). Named,
+# not imported: importing transformers costs seconds, and only TransDINO builds these.
+_CONV_THEN_NORM = {("transformers.models.resnet.modeling_resnet", "ResNetConvLayer"),
+                   ("transformers.models.resnet.modeling_resnet", "ResNetShortCut")}
 
 
 def _foldable(conv: nn.Module, norm: nn.Module) -> bool:
@@ -46,7 +47,9 @@ def fold_batch_norms(module: nn.Module) -> nn.Module:
                 if _foldable(child[i], child[i + 1]):
                     child[i] = fuse_conv_bn_eval(child[i], child[i + 1])
                     child[i + 1] = nn.Identity()
-        elif isinstance(child, _CONV_THEN_NORM) and _foldable(child.convolution, child.normalization):
+        elif (type(child).__module__, type(child).__name__) in _CONV_THEN_NORM and _foldable(
+            child.convolution, child.normalization
+        ):
             child.convolution = fuse_conv_bn_eval(child.convolution, child.normalization)
             child.normalization = nn.Identity()
     return module

@@ -64,6 +64,8 @@ def test_prepared_lite_networks_give_the_same_outputs(name):
         torch.testing.assert_close(b, a, atol=2e-4, rtol=1e-4)
     if name != "transdecomp":  # TransDecomp has no BatchNorm; the others' conv + BN pairs are folded
         assert norms_after < norms_before
+    if name == "transdino":  # every BatchNorm of transformers' ResNet follows its conv
+        assert not any(isinstance(m, nn.BatchNorm2d) for m in net.resnet.modules())
 
 
 def test_fold_batch_norms_refuses_a_training_module():
