@@ -56,6 +56,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             return 2
     failures = 0
     names_seen: dict[str, int] = {}
+    rows = []  # each image's Fig. 1 strip, for --figure
     for image_path in args.images:
         try:
             rgb = read_image(image_path)
@@ -73,8 +74,18 @@ def cmd_run(args: argparse.Namespace) -> int:
         names_seen[stem] = names_seen.get(stem, 0) + 1
         folder = args.out / (stem if names_seen[stem] == 1 else f"{stem}-{names_seen[stem]}")
         save_run(layers, folder)
+        if args.figure is not None:
+            from ghost.visualize import caption, figure_strip
+
+            rows.append(caption(figure_strip(layers), str(image_path), band=24))
         stages = ", ".join(f"{k} {v * 1000:.0f} ms" for k, v in layers.timings.items())
         print(f"{image_path} -> {folder}  ({stages})")
+    if rows:
+        from ghost.visualize import stack_rows
+
+        args.figure.parent.mkdir(parents=True, exist_ok=True)
+        _write_png(args.figure, stack_rows(rows))
+        print(f"figure with {len(rows)} rows -> {args.figure}")
     return 1 if failures else 0
 
 
@@ -103,6 +114,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--dinov3", type=Path, help="local DINOv3 folder (full-size weights only)")
     run.add_argument("--bf16", action="store_true", help="bf16 autocast (fast on CPUs with AMX)")
     run.add_argument("--out", type=Path, required=True, help="output folder: one subfolder per image")
+    run.add_argument("--figure", type=Path, help="also write every image's layer strip, stacked, to this PNG")
     run.set_defaults(handler=cmd_run)
 
     init = commands.add_parser("init-weights", help="write randomly initialised weights (marked untrained)")

@@ -102,6 +102,18 @@ def strip(images: Sequence[np.ndarray], captions: Sequence[str], *, height: int 
     return np.concatenate(tiles[:-1], axis=1)
 
 
+def stack_rows(rows: Sequence[np.ndarray], *, gap: int = 8) -> np.ndarray:
+    """Stack figure rows top to bottom on white, left-aligned (rows may differ in width)."""
+    width = max(row.shape[1] for row in rows)
+    height = sum(row.shape[0] for row in rows) + gap * (len(rows) - 1)
+    out = np.full((height, width, 3), 255, np.uint8)
+    top = 0
+    for row in rows:
+        out[top : top + row.shape[0], : row.shape[1]] = row
+        top += row.shape[0] + gap
+    return out
+
+
 def figure_strip(layers: GhostLayers, *, height: int = 192) -> np.ndarray:
     """The paper's Fig. 1 top row (plus the composite), captioned; marked when the weights are untrained."""
     panels = layer_images(layers)

@@ -57,6 +57,20 @@ def test_run_reports_bad_images_and_keeps_going(weights, tmp_path):
     assert (tmp_path / "out" / "good" / "figure.png").is_file()
 
 
+def test_figure_stacks_one_strip_per_image(weights, tmp_path):
+    wide, tall = tmp_path / "wide.png", tmp_path / "tall.png"
+    cv2.imwrite(str(wide), np.full((48, 96, 3), 90, np.uint8))
+    cv2.imwrite(str(tall), np.full((96, 48, 3), 160, np.uint8))
+    result = ghost("run", wide, tall, "--weights", weights, "--out", tmp_path / "out", "--figure", tmp_path / "fig.png")
+    assert result.returncode == 0, result.stderr
+    figure = cv2.imread(str(tmp_path / "fig.png"))
+    strips = [cv2.imread(str(tmp_path / "out" / name / "figure.png")) for name in ("wide", "tall")]
+    # Each row is that image's strip with its file name underneath, rows 8 px apart.
+    assert figure.shape[0] == sum(s.shape[0] + 24 for s in strips) + 8
+    assert figure.shape[1] == max(s.shape[1] for s in strips)
+    np.testing.assert_array_equal(figure[: strips[0].shape[0], : strips[0].shape[1]], strips[0])
+
+
 def test_wrong_size_mask_and_missing_weights(weights, tmp_path):
     image = tmp_path / "image.png"
     cv2.imwrite(str(image), np.zeros((48, 64, 3), np.uint8))
