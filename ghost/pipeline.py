@@ -76,7 +76,12 @@ def _unit(normals: torch.Tensor) -> torch.Tensor:
 
 
 class GhostPipeline:
-    """The four GHOST stages behind one call: ``pipeline(rgb) -> GhostLayers``."""
+    """The four GHOST stages behind one call: ``pipeline(rgb) -> GhostLayers``.
+
+    The modules handed in are prepared for inference in place (frozen, BatchNorms folded into their
+    convolutions, channels-last, bf16 weights with ``bf16``: :mod:`ghost.inference`), so they are
+    not for training afterwards; load a fresh copy for that.
+    """
 
     def __init__(
         self,
