@@ -71,7 +71,7 @@ class DAFNetConfig:
         """``lite``: CPU-sized, for the LiteBackbone (dim 64). ``full``: for DINOv3 ViT-S/16 (dim 384);
         the paper gives no DAF-Net widths, so MMSA takes the widths of the ResNet-34 it uses in
         TransDINO (64..512) with one residual block per stage, and the decoder stops widening at 128:
-        sized so that the full pipeline meets its 0.15 s budget on a 2-core CPU (bf16;
+        sized for the full pipeline's 0.15 s budget on a 2-core CPU (bf16;
         benchmarks/pipeline_speed.py). The deeper (2, 2, 2, 2) MMSA with a 256-wide F_4 costs 9 ms more."""
         if size == "lite":
             return cls(dino_dim=64 if dino_dim is None else dino_dim)

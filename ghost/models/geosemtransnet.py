@@ -75,7 +75,7 @@ class GeoSemTransNetConfig:
         """``lite``: CPU-sized, for the LiteBackbone (dim 64). ``full``: for DINOv3 ViT-S/16 (dim 384);
         the paper gives no widths, so ``E_tex`` takes ResNet widths (64..512) with one residual block
         per stage, and the SPADE decoder halves them on the way up (256..32) with a 64-wide shared
-        activation: sized so that the full pipeline meets its 0.15 s budget on a 2-core CPU (bf16;
+        activation: sized for the full pipeline's 0.15 s budget on a 2-core CPU (bf16;
         benchmarks/pipeline_speed.py). The SPADE paper's 128-wide activation with a 512..64 decoder
         costs 15 ms more."""
         if size == "lite":

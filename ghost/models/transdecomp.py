@@ -57,10 +57,10 @@ class TransDecompConfig:
     @classmethod
     def preset(cls, size: Literal["lite", "full"], dino_dim: int) -> TransDecompConfig:
         """``full``: four levels from stride 2 to 16, widths (64, 128, 256, 256), one gated conv per
-        level, a 2-layer, 256-wide ViT with 8 heads. The paper gives no widths; a level at full resolution (stride
-        1, two gated convs per level: 44 GFLOPs, 105 ms) alone would spend two thirds of the full
-        pipeline's 0.15 s CPU budget (benchmarks/pipeline_speed.py), so the heads' logits are
-        upsampled from stride 2 and the full-resolution mask cuts alpha and F at the outline.
+        level, a 2-layer, 256-wide ViT with 8 heads. The paper gives no widths; a level at full
+        resolution (stride 1, two gated convs per level: 44 GFLOPs, 105 ms) alone would spend two
+        thirds of the full pipeline's 0.15 s CPU budget (benchmarks/pipeline_speed.py), so the heads'
+        logits are upsampled from stride 2 and the full-resolution mask cuts alpha and F at the outline.
 
         ``lite``: four levels from stride 2 to 16, widths (8, 16, 32, 64), one gated conv per level,
         a 2-layer, 64-wide ViT. ``dino_dim`` is accepted for a uniform preset signature and unused.
