@@ -18,8 +18,8 @@ def _write_png(path: Path, image) -> None:
         raise OSError(f"could not write {path}")
 
 
-def save_run(layers, folder: Path) -> None:
-    """Write one image's layers as PNGs, ``layers.npz`` and the Fig. 1 strip ``figure.png``."""
+def save_run(layers, folder: Path):
+    """Write one image's layers as PNGs, ``layers.npz`` and the Fig. 1 strip ``figure.png``; return the strip."""
     import numpy as np
 
     from ghost.visualize import figure_strip, layer_images
@@ -27,12 +27,14 @@ def save_run(layers, folder: Path) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     for stem, image in layer_images(layers).items():
         _write_png(folder / f"{stem}.png", image)
-    _write_png(folder / "figure.png", figure_strip(layers))
+    figure = figure_strip(layers)
+    _write_png(folder / "figure.png", figure)
     arrays = layers.arrays()
     np.savez_compressed(
         folder / "layers.npz",
         **{k: arrays[k] for k in ("mask", "alpha", "foreground", "normal", "confidence", "textured", "composite")},
     )
+    return figure
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -73,11 +75,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         stem = Path(image_path).stem
         names_seen[stem] = names_seen.get(stem, 0) + 1
         folder = args.out / (stem if names_seen[stem] == 1 else f"{stem}-{names_seen[stem]}")
-        save_run(layers, folder)
+        figure = save_run(layers, folder)
         if args.figure is not None:
-            from ghost.visualize import caption, figure_strip
+            from ghost.visualize import caption
 
-            rows.append(caption(figure_strip(layers), str(image_path), band=24))
+            rows.append(caption(figure, str(image_path), band=24))
         stages = ", ".join(f"{k} {v * 1000:.0f} ms" for k, v in layers.timings.items())
         print(f"{image_path} -> {folder}  ({stages})")
     if rows:
