@@ -187,8 +187,9 @@ class GhostPipeline:
                 cache.popitem(last=False)
             return outputs
 
-        # Each key names everything the stage's outputs depend on, upstream choices included.
-        image_key = (_digest(rgb), self.model_size, self.bf16)
+        # Each key names everything the stage's outputs depend on, upstream choices included (the
+        # precision is fixed per pipeline, and so is every cache).
+        image_key = (_digest(rgb), self.model_size)
         mask_key = (*image_key, _digest(None if mask is None else np.asarray(mask, dtype=bool)))
         decomp_key = (*mask_key, "transdecomp" in skip)
         normal_key = (*decomp_key, "dafnet" in skip, _digest(None if normals is None else np.asarray(normals)))
