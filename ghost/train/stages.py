@@ -316,9 +316,9 @@ class GeoSemTransNetTask(StageTask):
 
 
 TASKS = {"transdino": TransDINOTask, "transdecomp": TransDecompTask, "dafnet": DAFNetTask, "geosemtransnet": GeoSemTransNetTask}
-# What each stage needs from earlier runs, with ground-truth inputs and with predicted ones.
+# What each stage needs from earlier runs, with ground-truth inputs and with predicted ones. TransDINO
+# has no inputs to predict; it takes a frozen backbone only when --backbone names one.
 NEEDS = {
-    "transdino": ((), ("backbone",)),
     "transdecomp": ((), ("backbone", "transdino")),
     "dafnet": (("backbone", "transdecomp"), ("backbone", "transdino", "transdecomp")),
     "geosemtransnet": (("backbone", "transdecomp"), ("backbone", "transdino", "transdecomp", "dafnet")),
@@ -328,9 +328,10 @@ NEEDS = {
 def make_task(args, train_cache, val_cache) -> StageTask:
     runs = {"backbone": args.backbone, "transdino": args.backbone,
             "transdecomp": args.transdecomp_run, "dafnet": args.dafnet_run}
-    need = NEEDS[args.stage][1 if args.inputs == "predicted" else 0]
     if args.stage == "transdino":
         need = ("backbone",) if args.backbone else ()
+    else:
+        need = NEEDS[args.stage][1 if args.inputs == "predicted" else 0]
     upstream = {}
     for name in need:
         run = runs[name]
