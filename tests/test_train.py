@@ -105,3 +105,17 @@ def test_config_overrides_reach_the_network_and_survive_export(frames, tmp_path)
 
     with pytest.raises(SystemExit, match="no field encoder_widths"):
         TransDecompTask(frames, frames, SIZE, upstream={}, config_overrides={"encoder_widths": [4]})
+
+
+def test_mono_export_rebuilds_the_trained_input_width(frames, tmp_path):
+    import argparse
+    import json
+
+    from ghost.train.cli import cmd_export
+    from ghost.train.mono_task import MonoTask
+
+    torch.manual_seed(0)
+    task = MonoTask(frames, frames, SIZE)  # input width 32, not the export flag's default 128
+    train(task, _config(max_steps=1, checkpoint_every=1), tmp_path, progress=False, log=lambda _: None)
+    cmd_export(argparse.Namespace(stage="mono", run=tmp_path, resolution=(96, 128)))
+    assert json.loads((tmp_path / "mono-lite" / "config.json").read_text())["config"]["input_width"] == SIZE[1]

@@ -91,7 +91,7 @@ def add_train_arguments(subparsers: argparse._SubParsersAction) -> None:
     exp.add_argument("stage", choices=STAGES)
     exp.add_argument("--run", type=Path, required=True, help="the run folder (holding checkpoint/)")
     exp.add_argument("--resolution", type=_size, default=(96, 128), metavar="WxH",
-                     help="the run's training resolution (sets mono-lite's input width; default 128x96)")
+                     help="for checkpoints without saved configs: the run's training resolution (mono-lite's input width; default 128x96)")
     exp.set_defaults(handler=cmd_export)
     asm = stages.add_parser("assemble", help="build a GHOST weights directory from per-stage run folders")
     for stage in STAGES[:4]:
@@ -219,6 +219,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     for name in names:
         prefix = f"model.{name}."
         state = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
+        saved = scalars.get("networks", {}).get(name)  # None in checkpoints older than the saved configs
         if name == "backbone":
             from ghost.backbones import LiteBackbone
 
@@ -230,7 +231,7 @@ def cmd_export(args: argparse.Namespace) -> int:
         elif name == "mono":
             from ghost.downstream.mono import MonoLite, MonoLiteConfig, save_mono
 
-            module = MonoLite(MonoLiteConfig(input_width=args.resolution[1]))
+            module = MonoLite(MonoLiteConfig(**saved) if saved else MonoLiteConfig(input_width=args.resolution[1]))
             module.load_state_dict(state)
             save_mono(args.run / "mono-lite", module, {"trained": True, "steps": scalars["step"], "wall_time_s": scalars["wall_time_s"],
                                                        "seed": scalars["config"]["seed"], "note": "exported from a checkpoint"})
@@ -239,7 +240,6 @@ def cmd_export(args: argparse.Namespace) -> int:
             from ghost.models.registry import build_network, preset_config
             from ghost.checkpoint import LITE_BACKBONE_DIM
 
-            saved = scalars.get("networks", {}).get(name)  # older checkpoints: the lite preset
             module = build_network(name, saved if saved is not None else preset_config(name, "lite", LITE_BACKBONE_DIM))
             config = module.config
         module.load_state_dict(state)
