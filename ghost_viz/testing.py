@@ -129,7 +129,3 @@ def wait_http(url: str, timeout: float = 15.0) -> None:
             if time.time() > deadline:
                 raise TimeoutError(f"{url} never answered") from error
             time.sleep(0.1)
-
-
-def frame_jpeg(path: str | Path) -> bytes:
-    return Path(path).read_bytes()
