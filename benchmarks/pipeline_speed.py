@@ -5,10 +5,12 @@ Each stage's FLOPs (torch's FlopCounterMode) and this machine's measured matmul 
 beside its time, so the table shows how far each stage is from the floor (FLOPs / throughput). The peak
 memory of a 1280x720 photo through the full pipeline is measured in a fresh subprocess.
 
-    python benchmarks/pipeline_speed.py [--repeats 20] [--threads N] [--json PATH]
+    python benchmarks/pipeline_speed.py [--repeats 20] [--threads N] [--no-compile] [--json PATH]
 
-Full-size weights are random (a DINOv3 ViT-S/16 and ResNet-34 of the real shapes): speed does not
-depend on the values.
+Each size runs four ways: fp32 and bf16 (AMX), each eager and ``torch.compile``d (``GhostPipeline(...,
+compile=True)``); a compiled row also gives its first call, which includes the compilation. Full-size
+weights are random (a DINOv3 ViT-S/16 and ResNet-34 of the real shapes): speed does not depend on the
+values.
 """
 
 from __future__ import annotations
@@ -81,6 +83,13 @@ def count_flops(call) -> int:
     return counter.get_total_flops()
 
 
+def first_call(pipeline: GhostPipeline) -> float:
+    """Seconds of the first pipeline call (for a compiled pipeline: the compilation)."""
+    start = time.perf_counter()
+    pipeline(np.random.default_rng(1).random((*pipeline.model_size, 3), dtype=np.float32))
+    return time.perf_counter() - start
+
+
 def end_to_end(pipeline: GhostPipeline, repeats: int) -> float:
     """The whole pipeline call on an image of the model size (includes resizing and NumPy conversion)."""
     rgb = np.random.default_rng(0).random((*pipeline.model_size, 3), dtype=np.float32)
@@ -109,6 +118,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's, one per core)")
     parser.add_argument("--sizes", nargs="+", default=["lite", "full"], choices=["lite", "full"])
+    parser.add_argument("--no-compile", action="store_true", help="skip the torch.compile rows (each compiles for a minute)")
     parser.add_argument("--json", type=Path, help="write the numbers as JSON")
     parser.add_argument("--peak-memory-child", help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -124,7 +134,7 @@ def main() -> None:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} CPUs, load average {load:.1f} at start")
     print(f"matmul throughput (2048^3): fp32 {throughput['fp32']:.0f} GFLOP/s, bf16 {throughput['bf16']:.0f} GFLOP/s\n")
     results: dict = {"matmul_gflops": throughput, "threads": torch.get_num_threads(), "load_average": load}
-    header = f"| weights | dtype | {' | '.join(STAGES)} | total (sum) | pipeline call |"
+    header = f"| weights | mode | {' | '.join(STAGES)} | total (sum) | pipeline call | first call |"
     print(header)
     print("|" + "---|" * (header.count("|") - 1))
     with tempfile.TemporaryDirectory() as tmp:
@@ -133,13 +143,17 @@ def main() -> None:
         if (default_weights_dir() / "manifest.json").is_file():
             h, w = GhostPipeline.from_pretrained().model_size
             runs["embedded"], labels["embedded"] = default_weights_dir(), f"embedded GHOST-lite @ {w}x{h}"
+        modes = [(dtype, compiled) for compiled in (False, True)[: 1 if args.no_compile else 2] for dtype in ("fp32", "bf16")]
         for size, weights in runs.items():
             flops = None
-            for dtype in ("fp32", "bf16"):
+            for dtype, compiled in modes:
                 bf16 = dtype == "bf16"
-                pipeline = GhostPipeline.from_pretrained(weights, bf16=bf16)
+                mode = f"{dtype} + compile" if compiled else dtype
+                pipeline = GhostPipeline.from_pretrained(weights, bf16=bf16, compile=compiled)
+                first = first_call(pipeline)
                 calls = stage_calls(pipeline)
-                flops = flops or {name: count_flops(call) for name, call in calls.items()}
+                if flops is None:  # counted on the eager modules: a compiled graph hides its operations
+                    flops = {name: count_flops(call) for name, call in calls.items()}
                 times = {name: time_call(call, bf16, args.repeats) for name, call in calls.items()}
                 total_call = end_to_end(pipeline, args.repeats)
                 cells = [
@@ -147,9 +161,14 @@ def main() -> None:
                     for s in STAGES
                 ]
                 total = sum(times.values())
-                print(f"| {labels[size]} | {dtype} | {' | '.join(cells)} | {total * 1000:.1f} ms | {total_call * 1000:.1f} ms |")
-                results.setdefault(size, {})[dtype] = {
+                print(
+                    f"| {labels[size]} | {mode} | {' | '.join(cells)} | {total * 1000:.1f} ms "
+                    f"| {total_call * 1000:.1f} ms | {first:.1f} s |",
+                    flush=True,
+                )
+                results.setdefault(size, {})[mode] = {
                     "total_s": total_call,
+                    "first_call_s": first,
                     "stages_s": times,
                     "stage_gflops": {k: v / 1e9 for k, v in flops.items()},
                 }

@@ -43,7 +43,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     from ghost.pipeline import GhostPipeline
 
     try:
-        pipeline = GhostPipeline.from_pretrained(args.weights, dinov3=args.dinov3, bf16=args.bf16)
+        pipeline = GhostPipeline.from_pretrained(
+            args.weights, dinov3=args.dinov3, bf16=args.bf16, compile=args.compile
+        )
     except (CheckpointError, FileNotFoundError) as error:
         _error(str(error))
         return 2
@@ -115,6 +117,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--weights", type=Path, help="GHOST weights directory (default: the embedded GHOST-lite)")
     run.add_argument("--dinov3", type=Path, help="local DINOv3 folder (full-size weights only)")
     run.add_argument("--bf16", action="store_true", help="bf16 autocast (fast on CPUs with AMX)")
+    run.add_argument(
+        "--compile", action="store_true",
+        help="torch.compile the networks: faster per image, after a first image that compiles (about a minute)",
+    )
     run.add_argument("--out", type=Path, required=True, help="output folder: one subfolder per image")
     run.add_argument("--figure", type=Path, help="also write every image's layer strip, stacked, to this PNG")
     run.set_defaults(handler=cmd_run)

@@ -8,6 +8,11 @@ Measured on the 2-core AVX-512 + AMX machine (docs/PERFORMANCE.md):
 - channels-last lets oneDNN pick its blocked convolution kernels instead of reordering every call;
 - casting the convolution and linear weights once removes autocast's per-call weight casts, which
   took a quarter of the DINOv3 ViT-S/16 forward.
+
+:func:`compile_for_inference` is the optional last step (``GhostPipeline(..., compile=True)``):
+Inductor fuses the many small elementwise operations between the convolutions and, with weight
+freezing, hands oneDNN pre-packed weights. It pays off only over many images: the first call
+compiles (about a minute for the full networks on two cores, less from Inductor's on-disk cache).
 """
 
 from __future__ import annotations
@@ -17,7 +22,9 @@ from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 # Layers whose weights autocast would cast to bf16 on every call (CPU's lower-precision op list).
-_CAST_ONCE = (nn.Conv1d, nn.Conv2d, nn.ConvTranspose2d, nn.Linear)
+# MultiheadAttention keeps its input projection as a bare parameter, not an nn.Linear: cast it too,
+# or Inductor's graph meets a float32 weight beside bf16 activations.
+_CAST_ONCE = (nn.Conv1d, nn.Conv2d, nn.ConvTranspose2d, nn.Linear, nn.MultiheadAttention)
 # transformers' ResNet blocks apply `convolution` then `normalization` (TransDINO's encoder). Named,
 # not imported: importing transformers costs seconds, and only TransDINO builds these.
 _CONV_THEN_NORM = {("transformers.models.resnet.modeling_resnet", "ResNetConvLayer"),
@@ -70,3 +77,15 @@ def prepare_for_inference(module: nn.Module, *, bf16: bool) -> nn.Module:
             if isinstance(layer, _CAST_ONCE):
                 layer.to(torch.bfloat16)
     return module
+
+
+def compile_for_inference(module: nn.Module) -> nn.Module:
+    """``torch.compile`` a prepared module for repeated inference at one input size.
+
+    Inductor's ``freezing`` treats the weights as constants (folded, pre-packed for oneDNN), which is
+    right here: a pipeline's weights never change after loading. ``dynamic=False`` because a
+    pipeline always runs its networks at one model size; a new size compiles again. Needs a C++
+    compiler at run time (Inductor generates C++ for the CPU). Returns the compiled wrapper; the
+    module itself is unchanged, and its attributes (``config``) stay reachable through the wrapper.
+    """
+    return torch.compile(module, dynamic=False, options={"freezing": True})

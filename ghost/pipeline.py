@@ -28,7 +28,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ghost.checkpoint import default_weights_dir, load_stages
-from ghost.inference import prepare_for_inference
+from ghost.inference import compile_for_inference, prepare_for_inference
 from ghost.layers import GhostLayers, Override
 
 MODEL_SIZE = (256, 256)
@@ -80,7 +80,9 @@ class GhostPipeline:
 
     The modules handed in are prepared for inference in place (frozen, BatchNorms folded into their
     convolutions, channels-last, bf16 weights with ``bf16``: :mod:`ghost.inference`), so they are
-    not for training afterwards; load a fresh copy for that.
+    not for training afterwards; load a fresh copy for that. With ``compile`` they are also
+    ``torch.compile``d: faster per image, but the first call compiles (about a minute for the full
+    networks on two cores), so it suits batches of images, not a one-off run.
     """
 
     def __init__(
@@ -92,10 +94,15 @@ class GhostPipeline:
         trained: bool = True,
         manifest: dict | None = None,
         bf16: bool = False,
+        compile: bool = False,
     ) -> None:
         self._bf16 = bool(bf16)
-        self.backbone = prepare_for_inference(backbone, bf16=self._bf16)
-        self.networks = {name: prepare_for_inference(network, bf16=self._bf16) for name, network in networks.items()}
+        self._compiled = bool(compile)
+        finish = compile_for_inference if compile else (lambda module: module)
+        self.backbone = finish(prepare_for_inference(backbone, bf16=self._bf16))
+        self.networks = {
+            name: finish(prepare_for_inference(network, bf16=self._bf16)) for name, network in networks.items()
+        }
         self.model_size = tuple(model_size)
         self.trained = trained
         self.manifest = manifest or {}
@@ -110,19 +117,28 @@ class GhostPipeline:
         *,
         dinov3: str | Path | None = None,
         bf16: bool = False,
+        compile: bool = False,
     ) -> GhostPipeline:
-        """Load a weights directory (default: the embedded GHOST-lite in assets/)."""
+        """Load a weights directory (default: the embedded GHOST-lite in assets/). ``bf16`` and
+        ``compile`` as for the constructor."""
         backbone, networks, manifest = load_stages(weights or default_weights_dir(), dinov3=dinov3)
         trained = bool(manifest["provenance"].get("trained", False))
         # Weights trained below the paper's 256x256 (the lite ones, on a CPU) record their resolution.
         model_size = tuple(manifest.get("model_size", MODEL_SIZE))
-        return cls(backbone, networks, model_size=model_size, trained=trained, manifest=manifest, bf16=bf16)
+        return cls(
+            backbone, networks, model_size=model_size, trained=trained, manifest=manifest, bf16=bf16, compile=compile
+        )
 
     @property
     def bf16(self) -> bool:
         """Whether the stages run under bf16 autocast. Fixed at construction: the conv and linear
         weights were cast to bf16 once then (``ghost.inference.prepare_for_inference``)."""
         return self._bf16
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the networks are ``torch.compile``d (``ghost.inference.compile_for_inference``)."""
+        return self._compiled
 
     def clear_cache(self) -> None:
         """Forget the stage outputs of earlier runs (the next call runs every stage)."""

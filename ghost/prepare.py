@@ -76,6 +76,7 @@ def prepare(
     pipeline: Any = None,
     dinov3: str | Path | None = None,
     bf16: bool = False,
+    compile: bool = False,
     ablate: bool = False,
     limit: int | None = None,
     progress: bool = True,
@@ -86,7 +87,8 @@ def prepare(
         data: a dataset folder (anything ``open_dataset`` reads).
         weights: GHOST weights directory; default the embedded GHOST-lite. Ignored with ``pipeline``.
         pipeline: a ready ``GhostPipeline`` (or a callable with its signature).
-        dinov3, bf16: as for ``GhostPipeline.from_pretrained`` (a local DINOv3 folder; bf16 autocast).
+        dinov3, bf16, compile: as for ``GhostPipeline.from_pretrained`` (a local DINOv3 folder; bf16
+            autocast; torch.compile the networks).
         ablate: also write the Table 5 composites, which ``ghost eval --ablate`` asks for.
         limit: only the first N frames (``ghost eval --limit N`` scores the same ones).
 
@@ -105,7 +107,7 @@ def prepare(
         from ghost.pipeline import GhostPipeline
 
         weights = Path(weights) if weights is not None else default_weights_dir()
-        pipeline = GhostPipeline.from_pretrained(weights, dinov3=dinov3, bf16=bf16)
+        pipeline = GhostPipeline.from_pretrained(weights, dinov3=dinov3, bf16=bf16, compile=compile)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -221,6 +223,10 @@ def add_prepare_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--weights", type=Path, help="GHOST weights directory (default: the embedded GHOST-lite)")
     parser.add_argument("--dinov3", type=Path, help="local DINOv3 folder (full-size weights only)")
     parser.add_argument("--bf16", action="store_true", help="bf16 autocast (fast on CPUs with AMX)")
+    parser.add_argument(
+        "--compile", action="store_true",
+        help="torch.compile the networks: faster per image, after a first image that compiles (about a minute)",
+    )
     parser.add_argument("--ablate", action="store_true", help="also write the Table 5 composites (for ghost eval --ablate)")
     parser.add_argument("--limit", type=int, help="only the first N frames")
 
@@ -229,7 +235,8 @@ def run_prepare_command(args: argparse.Namespace) -> int:
     """Run ``ghost prepare`` from parsed arguments; 0 on success, 2 on a setup error."""
     try:
         manifest = prepare(
-            args.data, args.out, weights=args.weights, dinov3=args.dinov3, bf16=args.bf16, ablate=args.ablate, limit=args.limit
+            args.data, args.out, weights=args.weights, dinov3=args.dinov3, bf16=args.bf16,
+            compile=args.compile, ablate=args.ablate, limit=args.limit
         )
     except (FileNotFoundError, ValueError) as error:
         print(f"ghost prepare: {error}", file=sys.stderr)

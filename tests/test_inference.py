@@ -83,3 +83,19 @@ def test_bf16_pipeline_agrees_with_fp32_on_the_embedded_weights():
     bf16 = GhostPipeline.from_pretrained(bf16=True)(rgb)
     assert (fp32.mask == bf16.mask).mean() > 0.98
     assert np.abs(fp32.composite - bf16.composite).mean() < 0.01
+
+
+def test_compiled_pipeline_gives_the_eager_layers():
+    """``compile=True`` (Inductor with frozen weights) changes speed, not results. bf16 because that is
+    where compiling met a float32 weight beside bf16 activations (MultiheadAttention's input
+    projection, now cast at load)."""
+    from ghost.data.io import read_image
+
+    rgb = read_image(sorted((default_weights_dir().parents[1] / "samples").glob("rgb-imgs/*-rgb.jpg"))[0])
+    compiled = GhostPipeline.from_pretrained(bf16=True, compile=True)
+    assert compiled.compiled and not GhostPipeline.from_pretrained().compiled
+    eager = GhostPipeline.from_pretrained(bf16=True)(rgb)
+    once, twice = compiled(rgb), compiled(rgb[::-1].copy())  # the second call reuses the compiled graphs
+    assert (once.mask == eager.mask).mean() > 0.995
+    assert np.abs(once.composite - eager.composite).mean() < 2e-3
+    assert twice.composite.shape == rgb.shape
