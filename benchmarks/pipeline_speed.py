@@ -149,6 +149,8 @@ def main() -> None:
             for dtype, compiled in modes:
                 bf16 = dtype == "bf16"
                 mode = f"{dtype} + compile" if compiled else dtype
+                if compiled:  # Dynamo's graphs are per class: drop the previous pipeline's (8 at most)
+                    torch._dynamo.reset()
                 pipeline = GhostPipeline.from_pretrained(weights, bf16=bf16, compile=compiled)
                 first = first_call(pipeline)
                 calls = stage_calls(pipeline)

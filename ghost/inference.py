@@ -83,9 +83,25 @@ def compile_for_inference(module: nn.Module) -> nn.Module:
     """``torch.compile`` a prepared module for repeated inference at one input size.
 
     Inductor's ``freezing`` treats the weights as constants (folded, pre-packed for oneDNN), which is
-    right here: a pipeline's weights never change after loading. ``dynamic=False`` because a
+    right here: a pipeline's weights never change after loading; it made TransDINO 27 -> 19 ms on
+    top of compiling. It is switched on around each call, where the compilation happens, because
+    ``torch.compile(options={"freezing": True})`` did not apply it (measured, torch 2.13) and setting
+    it globally would change every other compile in the process. ``dynamic=False`` because a
     pipeline always runs its networks at one model size; a new size compiles again. Needs a C++
     compiler at run time (Inductor generates C++ for the CPU). Returns the compiled wrapper; the
     module itself is unchanged, and its attributes (``config``) stay reachable through the wrapper.
+
+    Dynamo keeps its compiled graphs per class ``forward`` and recompiles at most 8 times, so build
+    one compiled pipeline per process: later instances of the same networks fall back to eager.
     """
-    return torch.compile(module, dynamic=False, options={"freezing": True})
+    from torch._inductor import config as inductor_config
+
+    compiled = torch.compile(module, dynamic=False)
+    compiled_forward = compiled.forward
+
+    def forward_with_frozen_weights(*args, **kwargs):
+        with inductor_config.patch(freezing=True):
+            return compiled_forward(*args, **kwargs)
+
+    compiled.forward = forward_with_frozen_weights
+    return compiled
