@@ -117,7 +117,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's, one per core)")
-    parser.add_argument("--sizes", nargs="+", default=["lite", "full"], choices=["lite", "full"])
+    parser.add_argument("--sizes", nargs="+", default=["lite", "full", "embedded"], choices=["lite", "full", "embedded"],
+                        help="random lite and full weights, and the shipped GHOST-lite (when assets/ has it)")  # fmt: skip
     parser.add_argument("--no-compile", action="store_true", help="skip the torch.compile rows (each compiles for a minute)")
     parser.add_argument("--json", type=Path, help="write the numbers as JSON")
     parser.add_argument("--peak-memory-child", help=argparse.SUPPRESS)
@@ -138,9 +139,10 @@ def main() -> None:
     print(header)
     print("|" + "---|" * (header.count("|") - 1))
     with tempfile.TemporaryDirectory() as tmp:
-        runs = {size: init_weights(Path(tmp) / size, size=size) for size in args.sizes}
-        labels = {size: f"{size} @ 256x256" for size in args.sizes}
-        if (default_weights_dir() / "manifest.json").is_file():
+        random_sizes = [size for size in args.sizes if size != "embedded"]
+        runs = {size: init_weights(Path(tmp) / size, size=size) for size in random_sizes}
+        labels = {size: f"{size} @ 256x256" for size in random_sizes}
+        if "embedded" in args.sizes and (default_weights_dir() / "manifest.json").is_file():
             h, w = GhostPipeline.from_pretrained().model_size
             runs["embedded"], labels["embedded"] = default_weights_dir(), f"embedded GHOST-lite @ {w}x{h}"
         modes = [(dtype, compiled) for compiled in (False, True)[: 1 if args.no_compile else 2] for dtype in ("fp32", "bf16")]
@@ -175,7 +177,7 @@ def main() -> None:
                     "stage_gflops": {k: v / 1e9 for k, v in flops.items()},
                 }
         peaks = {}
-        for size in args.sizes:
+        for size in random_sizes:
             threads = ["--threads", str(args.threads)] if args.threads else []
             out = subprocess.run(
                 [sys.executable, __file__, "--peak-memory-child", str(Path(tmp) / size), *threads],
@@ -184,7 +186,8 @@ def main() -> None:
             peaks[size] = float(out.stdout.strip().splitlines()[-1])
             results[size]["peak_rss_mib_1280x720"] = peaks[size]
     sizes = ", ".join(f"{size} {peak:.0f} MiB" for size, peak in peaks.items())
-    print(f"\npeak RSS of one 1280x720 photo through the pipeline (whole process, fp32): {sizes}")
+    if peaks:
+        print(f"\npeak RSS of one 1280x720 photo through the pipeline (whole process, fp32): {sizes}")
     if args.json:
         args.json.write_text(json.dumps(results, indent=2) + "\n")
 
