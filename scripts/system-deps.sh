@@ -1,11 +1,13 @@
 # Sourced by the set-up scripts: install the Debian packages a fresh machine lacks, and nothing else.
 #   libusb-1.0-0  open3d's Python module links against it
 #   chromium      the end-to-end browser test (Playwright drives Debian's build; `playwright install` cannot download)
+#   g++           the compiled-pipeline test (torch.compile: Inductor builds C++ for the CPU)
 ghost_missing=()
 [ -e /usr/lib/x86_64-linux-gnu/libusb-1.0.so.0 ] || ldconfig -p 2>/dev/null | grep -q libusb-1.0.so.0 || ghost_missing+=(libusb-1.0-0)
 for ghost_pkg in "$@"; do
   case "$ghost_pkg" in
     chromium) [ -x /usr/bin/chromium ] || ghost_missing+=(chromium) ;;
+    g++) command -v g++ >/dev/null 2>&1 || ghost_missing+=(g++) ;;
   esac
 done
 if [ ${#ghost_missing[@]} -gt 0 ]; then
