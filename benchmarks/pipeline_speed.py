@@ -145,7 +145,8 @@ def main() -> None:
         if "embedded" in args.sizes and (default_weights_dir() / "manifest.json").is_file():
             h, w = GhostPipeline.from_pretrained().model_size
             runs["embedded"], labels["embedded"] = default_weights_dir(), f"embedded GHOST-lite @ {w}x{h}"
-        modes = [(dtype, compiled) for compiled in (False, True)[: 1 if args.no_compile else 2] for dtype in ("fp32", "bf16")]
+        compile_choices = (False,) if args.no_compile else (False, True)
+        modes = [(dtype, compiled) for compiled in compile_choices for dtype in ("fp32", "bf16")]
         for size, weights in runs.items():
             flops = None
             for dtype, compiled in modes:
