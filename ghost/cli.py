@@ -41,6 +41,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from ghost.checkpoint import CheckpointError
     from ghost.data.io import read_image, read_mask
     from ghost.pipeline import GhostPipeline
+    from ghost.visualize import caption, stack_rows
 
     try:
         pipeline = GhostPipeline.from_pretrained(
@@ -79,14 +80,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         folder = args.out / (stem if names_seen[stem] == 1 else f"{stem}-{names_seen[stem]}")
         figure = save_run(layers, folder)
         if args.figure is not None:
-            from ghost.visualize import caption
-
             rows.append(caption(figure, str(image_path), band=24))
         stages = ", ".join(f"{k} {v * 1000:.0f} ms" for k, v in layers.timings.items())
         print(f"{image_path} -> {folder}  ({stages})")
     if rows:
-        from ghost.visualize import stack_rows
-
         args.figure.parent.mkdir(parents=True, exist_ok=True)
         _write_png(args.figure, stack_rows(rows))
         print(f"figure with {len(rows)} rows -> {args.figure}")
