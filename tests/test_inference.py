@@ -73,12 +73,14 @@ def test_fold_batch_norms_refuses_a_training_module():
         fold_batch_norms(nn.Sequential(nn.Conv2d(3, 4, 3), nn.BatchNorm2d(4)))
 
 
-def test_bf16_pipeline_agrees_with_fp32_on_the_embedded_weights():
-    if not (default_weights_dir() / "manifest.json").is_file():
-        pytest.skip("no embedded weights")
+def _first_bundled_sample() -> np.ndarray:
     from ghost.data.io import read_image
 
-    rgb = read_image(sorted((default_weights_dir().parents[1] / "samples").glob("rgb-imgs/*-rgb.jpg"))[0])
+    return read_image(sorted((default_weights_dir().parents[1] / "samples").glob("rgb-imgs/*-rgb.jpg"))[0])
+
+
+def test_bf16_pipeline_agrees_with_fp32_on_the_embedded_weights():
+    rgb = _first_bundled_sample()
     fp32 = GhostPipeline.from_pretrained()(rgb)
     bf16 = GhostPipeline.from_pretrained(bf16=True)(rgb)
     assert (fp32.mask == bf16.mask).mean() > 0.98
@@ -89,9 +91,7 @@ def test_compiled_pipeline_gives_the_eager_layers():
     """``compile=True`` (Inductor with frozen weights) changes speed, not results. bf16 because that is
     where compiling met a float32 weight beside bf16 activations (MultiheadAttention's input
     projection, now cast at load)."""
-    from ghost.data.io import read_image
-
-    rgb = read_image(sorted((default_weights_dir().parents[1] / "samples").glob("rgb-imgs/*-rgb.jpg"))[0])
+    rgb = _first_bundled_sample()
     compiled = GhostPipeline.from_pretrained(bf16=True, compile=True)
     assert compiled.compiled and not GhostPipeline.from_pretrained().compiled
     eager = GhostPipeline.from_pretrained(bf16=True)(rgb)
