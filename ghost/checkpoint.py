@@ -4,7 +4,9 @@ Layout::
 
     DIR/manifest.json               format version, size, backbone, each stage's config, provenance,
                                     the SHA-256 of every weights file, and optionally "model_size"
-                                    [H, W], the resolution the networks were trained at (default 256x256)
+                                    [H, W], the resolution the networks were trained at (default 256x256);
+                                    optionally "mask_size" [H, W], TransDINO's own, and "mirror_mask"
+                                    (true: average TransDINO with its mirrored run), both read by GhostPipeline
     DIR/backbone.safetensors        the lite backbone (absent for DINOv3, which lives in its own HF folder)
     DIR/transdino.safetensors  DIR/transdecomp.safetensors  DIR/dafnet.safetensors  DIR/geosemtransnet.safetensors
 
@@ -171,11 +173,15 @@ def save_stages(
     provenance: dict[str, Any],
     dtype: torch.dtype | None = None,
     model_size: tuple[int, int] | None = None,
+    mask_size: tuple[int, int] | None = None,
+    mirror_mask: bool = False,
 ) -> Path:
     """Write a weights directory (manifest last, so a half-written directory never looks complete).
 
     Args:
         model_size: (H, W) the networks were trained at, when not the paper's 256x256.
+        mask_size: (H, W) TransDINO was trained at, when not ``model_size``.
+        mirror_mask: record that TransDINO's probability is to be averaged with the mirrored image's.
     """
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
@@ -202,6 +208,10 @@ def save_stages(
     }
     if model_size is not None:
         manifest["model_size"] = [int(model_size[0]), int(model_size[1])]
+    if mask_size is not None:
+        manifest["mask_size"] = [int(mask_size[0]), int(mask_size[1])]
+    if mirror_mask:
+        manifest["mirror_mask"] = True
     (root / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
     return root
 

@@ -7,7 +7,10 @@ conditioned on normals, mask and F x alpha. The backbone runs once and its featu
 DAF-Net and GeoSemTransNet.
 
 Networks run at ``model_size`` (256x256, the paper's size, whatever the input's aspect ratio, unless the
-manifest records another training size); every output is resized back to the input resolution. Overrides reproduce the paper's ablations (Table 5):
+manifest records another training size); every output is resized back to the input resolution.
+TransDINO may run at its own ``mask_size`` (the backbone then runs a second time, at that size, for
+it), and may average its probability with that of the mirrored image (``mirror_mask``); both are
+read from the manifest, where the weights' training recorded them. Overrides reproduce the paper's ablations (Table 5):
 a given mask skips TransDINO, given normals skip DAF-Net, and ``skip`` drops TransDecomp (alpha = F = 0)
 or DAF-Net (normals = 0). Stages that did not run have confidence 0, which means "no estimate".
 """
@@ -91,6 +94,8 @@ class GhostPipeline:
         networks: dict[str, nn.Module],
         *,
         model_size: tuple[int, int] = MODEL_SIZE,
+        mask_size: tuple[int, int] | None = None,
+        mirror_mask: bool = False,
         trained: bool = True,
         manifest: dict | None = None,
         bf16: bool = False,
@@ -104,6 +109,8 @@ class GhostPipeline:
             name: finish(prepare_for_inference(network, bf16=self._bf16)) for name, network in networks.items()
         }
         self.model_size = tuple(model_size)
+        self.mask_size = tuple(mask_size or model_size)
+        self.mirror_mask = bool(mirror_mask)
         self.trained = trained
         self.manifest = manifest or {}
         # stage name -> {key of the stage's inputs: its model-resolution outputs}, least recent first.
@@ -125,8 +132,10 @@ class GhostPipeline:
         trained = bool(manifest["provenance"].get("trained", False))
         # Weights trained below the paper's 256x256 (the lite ones, on a CPU) record their resolution.
         model_size = tuple(manifest.get("model_size", MODEL_SIZE))
+        mask_size = tuple(manifest.get("mask_size", model_size))
         return cls(
-            backbone, networks, model_size=model_size, trained=trained, manifest=manifest, bf16=bf16, compile=compile
+            backbone, networks, model_size=model_size, mask_size=mask_size, mirror_mask=manifest.get("mirror_mask", False),
+            trained=trained, manifest=manifest, bf16=bf16, compile=compile,
         )
 
     @property
@@ -149,6 +158,21 @@ class GhostPipeline:
         context = torch.autocast("cpu", dtype=torch.bfloat16) if self.bf16 else nullcontext()
         with torch.inference_mode(), context:
             yield
+
+    def _segment(self, rgb_full: torch.Tensor, image: torch.Tensor, features) -> torch.Tensor:
+        """TransDINO's probability (1, 1, h, w) at ``mask_size``. ``image`` and ``features`` are the
+        model-size input and its backbone features, reused when the two sizes agree."""
+        if self.mask_size != self.model_size:
+            image = _resize(rgb_full, self.mask_size).clamp(0, 1)
+            features = self.backbone(image)
+        prob = torch.sigmoid(self.networks["transdino"](image, features).float())
+        if self.mirror_mask:
+            # Glass looks the same in a mirror, so TransDINO's two answers are two samples of one
+            # prediction; averaging them removes part of its variance (+1.3 points of val mIoU for
+            # GHOST-lite v3, at twice TransDINO's cost).
+            mirrored = image.flip(-1)
+            prob = (prob + torch.sigmoid(self.networks["transdino"](mirrored, self.backbone(mirrored)).float()).flip(-1)) / 2
+        return prob
 
     def __call__(
         self,
@@ -210,16 +234,16 @@ class GhostPipeline:
         decomp_key = (*mask_key, "transdecomp" in skip)
         normal_key = (*decomp_key, "dafnet" in skip, _digest(None if normals is None else np.asarray(normals)))
 
+        rgb_full = _to_tensor(rgb)
         with self._precision():
-            image = _resize(_to_tensor(rgb), self.model_size).clamp(0, 1)
+            image = _resize(rgb_full, self.model_size).clamp(0, 1)
             features = stage("backbone", image_key, lambda: self.backbone(image))
 
             if mask is None:
-                logits = stage("transdino", image_key, lambda: self.networks["transdino"](image, features))
-                prob_small = torch.sigmoid(logits.float())
-                full_prob = _resize(prob_small, size)
+                prob = stage("transdino", image_key, lambda: self._segment(rgb_full, image, features))
+                full_prob = _resize(prob, size)
                 full_mask = full_prob > MASK_THRESHOLD
-                mask_small = (prob_small > MASK_THRESHOLD).float()
+                mask_small = (_resize(prob, self.model_size) > MASK_THRESHOLD).float()
             else:
                 overrides["transdino"] = "given"
                 full_mask = _to_tensor(np.asarray(mask, dtype=bool).astype(np.float32)) > 0.5
@@ -263,7 +287,6 @@ class GhostPipeline:
         inside = full_mask.float()
         if normal_full is None:
             normal_full = _unit(_resize(normal_small.float(), size))
-        rgb_full = _to_tensor(rgb)
         textured = _resize(textured_small.float(), size).clamp(0, 1)
         composite = torch.where(full_mask, textured, rgb_full)
         return GhostLayers(

@@ -108,6 +108,26 @@ def test_manifest_model_size_is_used(tmp_path):
     assert layers.composite.shape == (90, 120, 3)
 
 
+def test_manifest_mask_size_and_mirror_reach_transdino(tmp_path):
+    from ghost.checkpoint import load_stages, save_stages
+
+    backbone, networks, manifest = load_stages(init_weights(tmp_path / "w", size="lite"))
+    root = save_stages(
+        tmp_path / "wm", size="lite", backbone_spec=manifest["backbone"], backbone=backbone, networks=networks,
+        provenance=manifest["provenance"], model_size=(128, 160), mask_size=(192, 224), mirror_mask=True,
+    )
+    pipeline = GhostPipeline.from_pretrained(root)
+    seen = []
+    pipeline.networks["transdino"].register_forward_hook(lambda module, args, out: seen.append(tuple(args[0].shape[-2:])))
+    rgb = np.random.default_rng(6).random((90, 120, 3), dtype=np.float32)
+    layers = pipeline(rgb)
+    assert seen == [(192, 224), (192, 224)]  # its own size, the image and its mirror
+    assert layers.model_size == (128, 160) and layers.mask_prob.shape == (90, 120)
+    # Averaged with its mirror, the mask of the mirrored photo is the mirrored mask.
+    mirrored = pipeline(np.ascontiguousarray(rgb[:, ::-1]))
+    assert np.allclose(mirrored.mask_prob, layers.mask_prob[:, ::-1], atol=1e-5)
+
+
 def test_unchanged_stages_are_reused(tmp_path):
     pipeline = GhostPipeline.from_pretrained(init_weights(tmp_path / "w", size="lite"))
     rgb = np.random.default_rng(5).random((120, 160, 3), dtype=np.float32)

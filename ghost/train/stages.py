@@ -354,8 +354,13 @@ def make_task(args, train_cache, val_cache) -> StageTask:
     return task
 
 
-def assemble(runs: dict[str, Path], out: Path, *, fp16: bool = False, model_size: tuple[int, int] | None = None) -> Path:
-    """A GHOST weights directory from four run folders (the backbone from the TransDINO run)."""
+def assemble(runs: dict[str, Path], out: Path, *, fp16: bool = False, model_size: tuple[int, int] | None = None,
+             mirror_mask: bool = False) -> Path:
+    """A GHOST weights directory from four run folders (the backbone from the TransDINO run).
+
+    ``model_size`` defaults to the TransDecomp run's resolution; TransDINO's run, when trained at
+    another one, sets the manifest's ``mask_size``.
+    """
     backbone, binfo = load_run_stage(runs["transdino"], "backbone")
     networks, provenance = {}, {"trained": True, "stages": {}}
     for name in NETWORKS:
@@ -370,8 +375,10 @@ def assemble(runs: dict[str, Path], out: Path, *, fp16: bool = False, model_size
         note="trained on synth-v1 by `ghost train`; see README.md",
     )
     if model_size is None:
-        model_size = tuple(first.get("resolution", (256, 256)))
+        model_size = tuple(provenance["stages"]["transdecomp"].get("resolution", (256, 256)))
+    mask_size = tuple(first.get("resolution", model_size))
     root = save_stages(out, size="lite", backbone_spec={"kind": "lite", "dim": backbone.dim, "widths": list(backbone.widths)},
                        backbone=backbone, networks=networks, provenance=provenance,
-                       dtype=torch.float16 if fp16 else None, model_size=model_size)
+                       dtype=torch.float16 if fp16 else None, model_size=model_size,
+                       mask_size=mask_size if mask_size != tuple(model_size) else None, mirror_mask=mirror_mask)
     return root
