@@ -180,7 +180,7 @@ def save_stages(
 
     Args:
         model_size: (H, W) the networks were trained at, when not the paper's 256x256.
-        mask_size: (H, W) TransDINO was trained at, when not ``model_size``.
+        mask_size: (H, W) TransDINO runs at, when not ``model_size``.
         mirror_mask: record that TransDINO's probability is to be averaged with the mirrored image's.
     """
     root = Path(root)

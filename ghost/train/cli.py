@@ -98,6 +98,8 @@ def add_train_arguments(subparsers: argparse._SubParsersAction) -> None:
         asm.add_argument(f"--{stage}", type=Path, required=True, help=f"the {stage} run folder")
     asm.add_argument("--out", type=Path, required=True)
     asm.add_argument("--fp16", action="store_true", help="store the weights as float16")
+    asm.add_argument("--mask-size", type=_size, metavar="WxH",
+                     help="the size TransDINO runs at in the pipeline (default: its run's training resolution)")
     asm.add_argument("--mirror-mask", action="store_true",
                      help="record in the manifest that the pipeline averages TransDINO with its run on the mirrored image")
     asm.set_defaults(handler=cmd_assemble)
@@ -202,7 +204,8 @@ def _rerun_recorder(path: Path, stage: str):
 def cmd_assemble(args: argparse.Namespace) -> int:
     from ghost.train.stages import assemble
 
-    root = assemble({s: getattr(args, s) for s in STAGES[:4]}, args.out, fp16=args.fp16, mirror_mask=args.mirror_mask)
+    root = assemble({s: getattr(args, s) for s in STAGES[:4]}, args.out, fp16=args.fp16, mask_size=args.mask_size,
+                    mirror_mask=args.mirror_mask)
     print(f"wrote {root}")
     print(json.dumps(json.loads((root / "manifest.json").read_text())["provenance"], indent=2))
     return 0

@@ -355,11 +355,11 @@ def make_task(args, train_cache, val_cache) -> StageTask:
 
 
 def assemble(runs: dict[str, Path], out: Path, *, fp16: bool = False, model_size: tuple[int, int] | None = None,
-             mirror_mask: bool = False) -> Path:
+             mask_size: tuple[int, int] | None = None, mirror_mask: bool = False) -> Path:
     """A GHOST weights directory from four run folders (the backbone from the TransDINO run).
 
-    ``model_size`` defaults to the TransDecomp run's resolution; TransDINO's run, when trained at
-    another one, sets the manifest's ``mask_size``.
+    ``model_size`` defaults to the TransDecomp run's resolution and ``mask_size`` to the TransDINO
+    run's; the manifest records ``mask_size`` only where the two differ.
     """
     backbone, binfo = load_run_stage(runs["transdino"], "backbone")
     networks, provenance = {}, {"trained": True, "stages": {}}
@@ -376,7 +376,7 @@ def assemble(runs: dict[str, Path], out: Path, *, fp16: bool = False, model_size
     )
     if model_size is None:
         model_size = tuple(provenance["stages"]["transdecomp"].get("resolution", (256, 256)))
-    mask_size = tuple(first.get("resolution", model_size))
+    mask_size = tuple(mask_size or first.get("resolution", model_size))
     root = save_stages(out, size="lite", backbone_spec={"kind": "lite", "dim": backbone.dim, "widths": list(backbone.widths)},
                        backbone=backbone, networks=networks, provenance=provenance,
                        dtype=torch.float16 if fp16 else None, model_size=model_size,
