@@ -6,7 +6,8 @@ Layout::
                                     the SHA-256 of every weights file, and optionally "model_size"
                                     [H, W], the resolution the networks were trained at (default 256x256);
                                     optionally "mask_size" [H, W], TransDINO's own, and "mirror_mask"
-                                    (true: average TransDINO with its mirrored run), both read by GhostPipeline
+                                    (true: average TransDINO with its mirrored run) and "mask_threshold"
+                                    (default 0.5), all read by GhostPipeline
     DIR/backbone.safetensors        the lite backbone (absent for DINOv3, which lives in its own HF folder)
     DIR/transdino.safetensors  DIR/transdecomp.safetensors  DIR/dafnet.safetensors  DIR/geosemtransnet.safetensors
 
@@ -175,6 +176,7 @@ def save_stages(
     model_size: tuple[int, int] | None = None,
     mask_size: tuple[int, int] | None = None,
     mirror_mask: bool = False,
+    mask_threshold: float | None = None,
 ) -> Path:
     """Write a weights directory (manifest last, so a half-written directory never looks complete).
 
@@ -182,6 +184,7 @@ def save_stages(
         model_size: (H, W) the networks were trained at, when not the paper's 256x256.
         mask_size: (H, W) TransDINO runs at, when not ``model_size``.
         mirror_mask: record that TransDINO's probability is to be averaged with the mirrored image's.
+        mask_threshold: the probability above which a pixel is glass, when not 0.5.
     """
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
@@ -212,6 +215,8 @@ def save_stages(
         manifest["mask_size"] = [int(mask_size[0]), int(mask_size[1])]
     if mirror_mask:
         manifest["mirror_mask"] = True
+    if mask_threshold is not None:
+        manifest["mask_threshold"] = float(mask_threshold)
     (root / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
     return root
 

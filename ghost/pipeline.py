@@ -9,8 +9,9 @@ DAF-Net and GeoSemTransNet.
 Networks run at ``model_size`` (256x256, the paper's size, whatever the input's aspect ratio, unless the
 manifest records another training size); every output is resized back to the input resolution.
 TransDINO may run at its own ``mask_size`` (the backbone then runs a second time, at that size, for
-it), and may average its probability with that of the mirrored image (``mirror_mask``); both are
-read from the manifest, where the weights' training recorded them. Overrides reproduce the paper's ablations (Table 5):
+it), may average its probability with that of the mirrored image (``mirror_mask``), and may cut it at
+its own ``mask_threshold``; all three are read from the manifest, which records how its weights are
+meant to run. Overrides reproduce the paper's ablations (Table 5):
 a given mask skips TransDINO, given normals skip DAF-Net, and ``skip`` drops TransDecomp (alpha = F = 0)
 or DAF-Net (normals = 0). Stages that did not run have confidence 0, which means "no estimate".
 """
@@ -96,6 +97,7 @@ class GhostPipeline:
         model_size: tuple[int, int] = MODEL_SIZE,
         mask_size: tuple[int, int] | None = None,
         mirror_mask: bool = False,
+        mask_threshold: float = MASK_THRESHOLD,
         trained: bool = True,
         manifest: dict | None = None,
         bf16: bool = False,
@@ -111,6 +113,7 @@ class GhostPipeline:
         self.model_size = tuple(model_size)
         self.mask_size = tuple(mask_size or model_size)
         self.mirror_mask = bool(mirror_mask)
+        self.mask_threshold = float(mask_threshold)
         self.trained = trained
         self.manifest = manifest or {}
         # stage name -> {key of the stage's inputs: its model-resolution outputs}, least recent first.
@@ -135,6 +138,7 @@ class GhostPipeline:
         mask_size = tuple(manifest.get("mask_size", model_size))
         return cls(
             backbone, networks, model_size=model_size, mask_size=mask_size, mirror_mask=manifest.get("mirror_mask", False),
+            mask_threshold=manifest.get("mask_threshold", MASK_THRESHOLD),
             trained=trained, manifest=manifest, bf16=bf16, compile=compile,
         )
 
@@ -242,8 +246,8 @@ class GhostPipeline:
             if mask is None:
                 prob = stage("transdino", image_key, lambda: self._segment(rgb_full, image, features))
                 full_prob = _resize(prob, size)
-                full_mask = full_prob > MASK_THRESHOLD
-                mask_small = (_resize(prob, self.model_size) > MASK_THRESHOLD).float()
+                full_mask = full_prob > self.mask_threshold
+                mask_small = (_resize(prob, self.model_size) > self.mask_threshold).float()
             else:
                 overrides["transdino"] = "given"
                 full_mask = _to_tensor(np.asarray(mask, dtype=bool).astype(np.float32)) > 0.5

@@ -108,13 +108,14 @@ def test_manifest_model_size_is_used(tmp_path):
     assert layers.composite.shape == (90, 120, 3)
 
 
-def test_manifest_mask_size_and_mirror_reach_transdino(tmp_path):
+def test_manifest_mask_size_mirror_and_threshold_reach_transdino(tmp_path):
     from ghost.checkpoint import load_stages, save_stages
 
     backbone, networks, manifest = load_stages(init_weights(tmp_path / "w", size="lite"))
     root = save_stages(
         tmp_path / "wm", size="lite", backbone_spec=manifest["backbone"], backbone=backbone, networks=networks,
         provenance=manifest["provenance"], model_size=(128, 160), mask_size=(192, 224), mirror_mask=True,
+        mask_threshold=0.9,
     )
     pipeline = GhostPipeline.from_pretrained(root)
     seen = []
@@ -123,6 +124,8 @@ def test_manifest_mask_size_and_mirror_reach_transdino(tmp_path):
     layers = pipeline(rgb)
     assert seen == [(192, 224), (192, 224)]  # its own size, the image and its mirror
     assert layers.model_size == (128, 160) and layers.mask_prob.shape == (90, 120)
+    # Random weights give probabilities a little over 0.5: the manifest's 0.9 leaves no glass.
+    assert np.any(layers.mask_prob > 0.5) and not layers.mask.any()
     # Averaged with its mirror, the mask of the mirrored photo is the mirrored mask.
     mirrored = pipeline(np.ascontiguousarray(rgb[:, ::-1]))
     assert np.allclose(mirrored.mask_prob, layers.mask_prob[:, ::-1], atol=1e-5)

@@ -102,6 +102,7 @@ def add_train_arguments(subparsers: argparse._SubParsersAction) -> None:
                      help="the size TransDINO runs at in the pipeline (default: its run's training resolution)")
     asm.add_argument("--mirror-mask", action="store_true",
                      help="record in the manifest that the pipeline averages TransDINO with its run on the mirrored image")
+    asm.add_argument("--mask-threshold", type=float, help="TransDINO's probability above which a pixel is glass (default 0.5)")
     asm.set_defaults(handler=cmd_assemble)
 
 
@@ -205,7 +206,7 @@ def cmd_assemble(args: argparse.Namespace) -> int:
     from ghost.train.stages import assemble
 
     root = assemble({s: getattr(args, s) for s in STAGES[:4]}, args.out, fp16=args.fp16, mask_size=args.mask_size,
-                    mirror_mask=args.mirror_mask)
+                    mirror_mask=args.mirror_mask, mask_threshold=args.mask_threshold)
     print(f"wrote {root}")
     print(json.dumps(json.loads((root / "manifest.json").read_text())["provenance"], indent=2))
     return 0

@@ -355,7 +355,8 @@ def make_task(args, train_cache, val_cache) -> StageTask:
 
 
 def assemble(runs: dict[str, Path], out: Path, *, fp16: bool = False, model_size: tuple[int, int] | None = None,
-             mask_size: tuple[int, int] | None = None, mirror_mask: bool = False) -> Path:
+             mask_size: tuple[int, int] | None = None, mirror_mask: bool = False,
+             mask_threshold: float | None = None) -> Path:
     """A GHOST weights directory from four run folders (the backbone from the TransDINO run).
 
     ``model_size`` defaults to the TransDecomp run's resolution and ``mask_size`` to the TransDINO
@@ -380,5 +381,6 @@ def assemble(runs: dict[str, Path], out: Path, *, fp16: bool = False, model_size
     root = save_stages(out, size="lite", backbone_spec={"kind": "lite", "dim": backbone.dim, "widths": list(backbone.widths)},
                        backbone=backbone, networks=networks, provenance=provenance,
                        dtype=torch.float16 if fp16 else None, model_size=model_size,
-                       mask_size=mask_size if mask_size != tuple(model_size) else None, mirror_mask=mirror_mask)
+                       mask_size=mask_size if mask_size != tuple(model_size) else None, mirror_mask=mirror_mask,
+                       mask_threshold=mask_threshold)
     return root
