@@ -57,7 +57,9 @@ def stage_calls(pipeline: GhostPipeline):
     nets = pipeline.networks
     return {
         "backbone": lambda: pipeline.backbone(image),
-        "transdino": lambda: nets["transdino"](image, features),
+        # As the pipeline runs it: at its mask size (with its own backbone pass) and mirrored, where
+        # the manifest says so.
+        "transdino": lambda: pipeline.segment(image, image, features),
         "transdecomp": lambda: nets["transdecomp"](image, mask),
         "dafnet": lambda: nets["dafnet"](image, mask, alpha, foreground, features),
         "geosemtransnet": lambda: nets["geosemtransnet"](image, foreground, alpha, normal, mask, features),

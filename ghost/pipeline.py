@@ -163,9 +163,11 @@ class GhostPipeline:
         with torch.inference_mode(), context:
             yield
 
-    def _segment(self, rgb_full: torch.Tensor, image: torch.Tensor, features) -> torch.Tensor:
-        """TransDINO's probability (1, 1, h, w) at ``mask_size``. ``image`` and ``features`` are the
-        model-size input and its backbone features, reused when the two sizes agree."""
+    def segment(self, rgb_full: torch.Tensor, image: torch.Tensor, features) -> torch.Tensor:
+        """TransDINO's probability (1, 1, h, w) at ``mask_size``, from the photo ``rgb_full``
+        (1, 3, H, W). ``image`` and ``features`` are the model-size input and its backbone features,
+        reused when the two sizes agree. Call it under the pipeline's precision (inference mode, and
+        bf16 autocast for a bf16 pipeline)."""
         if self.mask_size != self.model_size:
             image = _resize(rgb_full, self.mask_size).clamp(0, 1)
             features = self.backbone(image)
@@ -244,7 +246,7 @@ class GhostPipeline:
             features = stage("backbone", image_key, lambda: self.backbone(image))
 
             if mask is None:
-                prob = stage("transdino", image_key, lambda: self._segment(rgb_full, image, features))
+                prob = stage("transdino", image_key, lambda: self.segment(rgb_full, image, features))
                 full_prob = _resize(prob, size)
                 full_mask = full_prob > self.mask_threshold
                 mask_small = (_resize(prob, self.model_size) > self.mask_threshold).float()
