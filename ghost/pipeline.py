@@ -4,7 +4,7 @@ The order is the paper's (Sec. 3.1): TransDINO gives the mask; TransDecomp, on R
 alpha and the grey foreground F; DAF-Net, on RGB, mask, alpha and F plus the DINO features, gives unit
 normals and their vMF concentration; GeoSemTransNet repaints the object from RGB, F and alpha,
 conditioned on normals, mask and F x alpha. The backbone runs once and its features feed TransDINO,
-DAF-Net and GeoSemTransNet.
+DAF-Net and GeoSemTransNet (TransDINO gets its own pass where it has its own size, below).
 
 Networks run at ``model_size`` (256x256, the paper's size, whatever the input's aspect ratio, unless the
 manifest records another training size); every output is resized back to the input resolution.
