@@ -114,6 +114,10 @@ class GhostPipeline:
         self.mask_size = tuple(mask_size or model_size)
         self.mirror_mask = bool(mirror_mask)
         self.mask_threshold = float(mask_threshold)
+        if not 0.0 < self.mask_threshold < 1.0:
+            raise ValueError(f"mask_threshold must lie strictly between 0 and 1, got {mask_threshold}")
+        if len(self.mask_size) != 2 or min(self.mask_size) <= 0:
+            raise ValueError(f"mask_size must be (H, W) with positive sides, got {mask_size}")
         self.trained = trained
         self.manifest = manifest or {}
         # stage name -> {key of the stage's inputs: its model-resolution outputs}, least recent first.

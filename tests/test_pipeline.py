@@ -130,6 +130,14 @@ def test_manifest_mask_size_mirror_and_threshold_reach_transdino(tmp_path):
     mirrored = pipeline(np.ascontiguousarray(rgb[:, ::-1]))
     assert np.allclose(mirrored.mask_prob, layers.mask_prob[:, ::-1], atol=1e-5)
 
+    # A manifest with a threshold that cannot cut a probability is refused when it loads.
+    bad = save_stages(
+        tmp_path / "bad", size="lite", backbone_spec=manifest["backbone"], backbone=backbone, networks=networks,
+        provenance=manifest["provenance"], mask_threshold=1.5,
+    )
+    with pytest.raises(ValueError, match="mask_threshold must lie strictly between 0 and 1"):
+        GhostPipeline.from_pretrained(bad)
+
 
 def test_unchanged_stages_are_reused(tmp_path):
     pipeline = GhostPipeline.from_pretrained(init_weights(tmp_path / "w", size="lite"))
