@@ -139,9 +139,9 @@ class GhostPipeline:
         trained = bool(manifest["provenance"].get("trained", False))
         # Weights trained below the paper's 256x256 (the lite ones, on a CPU) record their resolution.
         model_size = tuple(manifest.get("model_size", MODEL_SIZE))
-        mask_size = tuple(manifest.get("mask_size", model_size))
         return cls(
-            backbone, networks, model_size=model_size, mask_size=mask_size, mirror_mask=manifest.get("mirror_mask", False),
+            backbone, networks, model_size=model_size, mask_size=manifest.get("mask_size"),
+            mirror_mask=manifest.get("mirror_mask", False),
             mask_threshold=manifest.get("mask_threshold", MASK_THRESHOLD),
             trained=trained, manifest=manifest, bf16=bf16, compile=compile,
         )
