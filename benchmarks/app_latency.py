@@ -11,8 +11,7 @@
 
     python benchmarks/app_latency.py [--repeats 5] [--json PATH] [--screenshots docs]
 
-Models: the embedded default (assets/weights) when it is on disk; otherwise random weights of the same
-architectures, which cost the same time (the table says which). Photos: ClearGrasp real frames
+Models: the embedded default (assets/weights: GHOST-lite and mono-lite). Photos: ClearGrasp real frames
 (shared/data/cleargrasp-sample), which also give the ground truth shown in the screenshots.
 """
 
@@ -50,25 +49,6 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def _weights_flags(folder: Path) -> tuple[list[str], str]:
-    ghost_default = ROOT / "assets" / "weights" / "ghost-lite" / "manifest.json"
-    mono_default = ROOT / "assets" / "weights" / "mono-lite" / "config.json"
-    flags, notes = [], []
-    if not ghost_default.is_file():
-        from ghost.checkpoint import init_weights
-
-        init_weights(folder / "ghost", size="lite")
-        flags += ["--weights", str(folder / "ghost")]
-        notes.append("GHOST-lite random weights (the embedded default is not on disk yet)")
-    if not mono_default.is_file():
-        from ghost.downstream.mono import MonoLite, MonoLiteConfig, save_mono
-
-        save_mono(folder / "mono", MonoLite(MonoLiteConfig()), {"trained": False})
-        flags += ["--depth", f"mono-lite:{folder / 'mono'}"]
-        notes.append("mono-lite random weights")
-    return flags, "; ".join(notes) or "embedded default (GHOST-lite + mono-lite)"
 
 
 class Server:
@@ -152,7 +132,7 @@ def main() -> int:
 
     with tempfile.TemporaryDirectory(prefix="ghost-viz-bench-") as tmp:
         tmp = Path(tmp)
-        flags, models = _weights_flags(tmp)
+        flags, models = [], "embedded default (GHOST-lite + mono-lite)"
         if CLEARGRASP.is_dir():
             flags += ["--data", str(CLEARGRASP)]
         small = [_photo(PHOTOS[i % len(PHOTOS)], (640, 480), tmp / f"small{i}.jpg", variant=i) for i in range(args.repeats)]

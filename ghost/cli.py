@@ -7,6 +7,17 @@ import sys
 from pathlib import Path
 
 
+def add_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of ``GhostPipeline.from_pretrained``, shared by ``ghost run`` and ``ghost prepare``."""
+    parser.add_argument("--weights", type=Path, help="GHOST weights directory (default: the embedded GHOST-lite)")
+    parser.add_argument("--dinov3", type=Path, help="local DINOv3 folder (full-size weights only)")
+    parser.add_argument("--bf16", action="store_true", help="bf16 autocast (fast on CPUs with AMX)")
+    parser.add_argument(
+        "--compile", action="store_true",
+        help="torch.compile the networks: faster per image, after a first image that compiles (about a minute)",
+    )
+
+
 def _error(message: str) -> None:
     print(f"ghost: error: {message}", file=sys.stderr)
 
@@ -111,13 +122,7 @@ def build_parser() -> argparse.ArgumentParser:
     run = commands.add_parser("run", help="run GHOST on images and write every layer")
     run.add_argument("images", nargs="+", type=Path, help="PNG, JPEG, WEBP or EXR images")
     run.add_argument("--mask", type=Path, help="a mask PNG (same size as the images) replacing TransDINO")
-    run.add_argument("--weights", type=Path, help="GHOST weights directory (default: the embedded GHOST-lite)")
-    run.add_argument("--dinov3", type=Path, help="local DINOv3 folder (full-size weights only)")
-    run.add_argument("--bf16", action="store_true", help="bf16 autocast (fast on CPUs with AMX)")
-    run.add_argument(
-        "--compile", action="store_true",
-        help="torch.compile the networks: faster per image, after a first image that compiles (about a minute)",
-    )
+    add_pipeline_arguments(run)
     run.add_argument("--out", type=Path, required=True, help="output folder: one subfolder per image")
     run.add_argument("--figure", type=Path, help="also write every image's layer strip, stacked, to this PNG")
     run.set_defaults(handler=cmd_run)

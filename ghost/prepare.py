@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from ghost.cli import add_pipeline_arguments
 from ghost.data.io import DEPTH_SUFFIXES
 
 MANIFEST = "manifest.json"
@@ -220,13 +221,7 @@ def add_prepare_arguments(parser: argparse.ArgumentParser) -> None:
     """The flags of ``ghost prepare``."""
     parser.add_argument("--data", type=Path, required=True, help="dataset folder (ClearGrasp, synth-v1, a folder of images)")
     parser.add_argument("--out", type=Path, required=True, help="output folder: <frame>/<variant>.rgb.png + manifest.json")
-    parser.add_argument("--weights", type=Path, help="GHOST weights directory (default: the embedded GHOST-lite)")
-    parser.add_argument("--dinov3", type=Path, help="local DINOv3 folder (full-size weights only)")
-    parser.add_argument("--bf16", action="store_true", help="bf16 autocast (fast on CPUs with AMX)")
-    parser.add_argument(
-        "--compile", action="store_true",
-        help="torch.compile the networks: faster per image, after a first image that compiles (about a minute)",
-    )
+    add_pipeline_arguments(parser)
     parser.add_argument("--ablate", action="store_true", help="also write the Table 5 composites (for ghost eval --ablate)")
     parser.add_argument("--limit", type=int, help="only the first N frames")
 

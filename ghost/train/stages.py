@@ -27,11 +27,11 @@ from ghost.backbones import LiteBackbone
 from ghost.checkpoint import LITE_BACKBONE_DIM, load_module, save_module, save_stages
 from ghost.models.registry import NETWORKS, build_network, preset_config
 from ghost.models.transdecomp import reconstruct
+from ghost.pipeline import MASK_THRESHOLD  # validation cuts at the pipeline's default, whatever a manifest ships
 from ghost.train.augment import augment_batch, resize_batch
 from ghost.train.cache import decode
 
 FIELDS = ("rgb", "mask", "normals", "background", "opaque_rgb", "K")
-MASK_THRESHOLD = 0.5
 
 
 # ---------------------------------------------------------------------------------------------
