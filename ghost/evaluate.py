@@ -223,11 +223,15 @@ def score_prediction(
 def stage_metrics(layers: Any, sample: Sample) -> dict[str, dict[str, float]]:
     """Each GHOST stage against the ground truth the sample has.
 
-    transdino: ``miou`` and ``iou`` of layers.mask vs the gt mask; dafnet: ``normal_metrics`` of
+    transdino: ``miou``, ``iou``, ``precision`` and ``recall`` of layers.mask vs the gt mask; dafnet: ``normal_metrics`` of
     layers.normal inside the gt mask; transdecomp: ``l1`` = mean over the gt mask and the three
     channels of |alpha F + (1 - alpha) B - I| with the true background B (frames that have one).
     """
-    segmentation = {"miou": metrics.miou(layers.mask, sample.mask), "iou": metrics.mask_iou(layers.mask, sample.mask)}
+    precision, recall = metrics.mask_precision_recall(layers.mask, sample.mask)
+    segmentation = {
+        "miou": metrics.miou(layers.mask, sample.mask), "iou": metrics.mask_iou(layers.mask, sample.mask),
+        "precision": precision, "recall": recall,
+    }
     out = {"transdino": segmentation}
     if sample.normals is not None:
         out["dafnet"] = metrics.normal_metrics(layers.normal, sample.normals, sample.mask)

@@ -102,6 +102,17 @@ def mask_iou(pred: np.ndarray, gt: np.ndarray) -> float:
     return float(np.count_nonzero(pred & gt) / union) if union else float("nan")
 
 
+def mask_precision_recall(pred: np.ndarray, gt: np.ndarray) -> tuple[float, float]:
+    """|pred & gt| / |pred| and |pred & gt| / |gt| of two bool masks (H, W): how much of what was
+    found is glass, and how much of the glass was found. Each is NaN when its denominator is empty."""
+    pred, gt = np.asarray(pred, dtype=bool), np.asarray(gt, dtype=bool)
+    if pred.shape != gt.shape:
+        raise ValueError(f"masks differ in shape: {pred.shape} vs {gt.shape}")
+    hits = np.count_nonzero(pred & gt)
+    found, present = np.count_nonzero(pred), np.count_nonzero(gt)
+    return (hits / found if found else float("nan")), (hits / present if present else float("nan"))
+
+
 def miou(pred: np.ndarray, gt: np.ndarray) -> float:
     """Mean IoU over the two classes, transparent object and background (Table 1's mIoU).
 

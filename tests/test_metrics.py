@@ -103,6 +103,18 @@ def test_iou_and_miou_by_hand():
     assert math.isnan(metrics.miou(np.zeros(0, bool), np.zeros(0, bool)))
 
 
+def test_mask_precision_and_recall_by_hand():
+    pred = np.array([1, 1, 1, 0, 0], bool)
+    gt = np.array([0, 1, 1, 1, 1], bool)
+    assert metrics.mask_precision_recall(pred, gt) == pytest.approx((2 / 3, 2 / 4))
+    precision, recall = metrics.mask_precision_recall(np.zeros(5, bool), gt)
+    assert math.isnan(precision) and recall == 0.0  # nothing found: precision undefined
+    precision, recall = metrics.mask_precision_recall(pred, np.zeros(5, bool))
+    assert precision == 0.0 and math.isnan(recall)  # no glass: recall undefined
+    with pytest.raises(ValueError, match="differ in shape"):
+        metrics.mask_precision_recall(pred, gt[:4])
+
+
 # --- reconstruction ---------------------------------------------------------------------------
 
 
