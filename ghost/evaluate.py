@@ -223,9 +223,10 @@ def score_prediction(
 def stage_metrics(layers: Any, sample: Sample) -> dict[str, dict[str, float]]:
     """Each GHOST stage against the ground truth the sample has.
 
-    transdino: ``miou``, ``iou``, ``precision`` and ``recall`` of layers.mask vs the gt mask; dafnet: ``normal_metrics`` of
-    layers.normal inside the gt mask; transdecomp: ``l1`` = mean over the gt mask and the three
-    channels of |alpha F + (1 - alpha) B - I| with the true background B (frames that have one).
+    transdino: ``miou``, ``iou``, ``precision`` and ``recall`` of layers.mask vs the gt mask; dafnet:
+    ``normal_metrics`` of layers.normal inside the gt mask; transdecomp: ``l1`` = mean over the gt
+    mask and the three channels of |alpha F + (1 - alpha) B - I| with the true background B (frames
+    that have one).
     """
     precision, recall = metrics.mask_precision_recall(layers.mask, sample.mask)
     segmentation = {

@@ -93,11 +93,17 @@ def normal_metrics_from_depth(
     return normal_metrics(geometry.normals_from_depth(depth, K, baseline=baseline), gt_normals, mask)
 
 
-def mask_iou(pred: np.ndarray, gt: np.ndarray) -> float:
-    """|pred & gt| / |pred | gt| of two bool masks (H, W); NaN when both are empty."""
+def _bool_masks(pred: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two masks as bool arrays of one shape (a clear error where the shapes differ)."""
     pred, gt = np.asarray(pred, dtype=bool), np.asarray(gt, dtype=bool)
     if pred.shape != gt.shape:
         raise ValueError(f"masks differ in shape: {pred.shape} vs {gt.shape}")
+    return pred, gt
+
+
+def mask_iou(pred: np.ndarray, gt: np.ndarray) -> float:
+    """|pred & gt| / |pred | gt| of two bool masks (H, W); NaN when both are empty."""
+    pred, gt = _bool_masks(pred, gt)
     union = np.count_nonzero(pred | gt)
     return float(np.count_nonzero(pred & gt) / union) if union else float("nan")
 
@@ -105,9 +111,7 @@ def mask_iou(pred: np.ndarray, gt: np.ndarray) -> float:
 def mask_precision_recall(pred: np.ndarray, gt: np.ndarray) -> tuple[float, float]:
     """|pred & gt| / |pred| and |pred & gt| / |gt| of two bool masks (H, W): how much of what was
     found is glass, and how much of the glass was found. Each is NaN when its denominator is empty."""
-    pred, gt = np.asarray(pred, dtype=bool), np.asarray(gt, dtype=bool)
-    if pred.shape != gt.shape:
-        raise ValueError(f"masks differ in shape: {pred.shape} vs {gt.shape}")
+    pred, gt = _bool_masks(pred, gt)
     hits = np.count_nonzero(pred & gt)
     found, present = np.count_nonzero(pred), np.count_nonzero(gt)
     return (hits / found if found else float("nan")), (hits / present if present else float("nan"))
