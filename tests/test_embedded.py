@@ -29,7 +29,7 @@ def test_embedded_weights_are_trained_and_within_30_mb():
 def test_embedded_ghost_finds_the_glass_and_lowers_mono_lite_errors(tmp_path):
     """On the four bundled val frames (never trained on): TransDINO finds most of the glass, and
     mono-lite's depth and normal errors inside the mask drop on the GHOST composite. Measured with
-    the shipped v3.3 and mono-lite phase 4: mIoU 0.95, depth RMSE -43 %, normal error -29 % (v3.2
+    the shipped v3.3 and mono-lite phase 4: mIoU 0.95, depth RMSE -44 %, normal error -29 % (v3.2
     gave 0.95, -22 %, -17 %; v3 0.92, -14 %, -12 %; v2's 0.77 mIoU would fail)."""
     evaluate(ASSETS / "samples", get_depth_model("mono-lite"), GhostPipeline.from_pretrained(), tmp_path)
     summary = json.loads((tmp_path / "summary.json").read_text())
