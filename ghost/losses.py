@@ -598,7 +598,11 @@ def opaque_supervision_loss(
 class GeoSemTransNetLossWeights:
     """lambda_sfs = 10, lambda_grad = 5, lambda_fg = 2, lambda_bound = 1 (Eq. 18, Sec. 3.5), plus choices.
 
-    * ``opaque`` = 0.0: weight of :func:`opaque_supervision_loss` (0 = the paper's objective).
+    * ``opaque`` = 0.0: weight of :func:`opaque_supervision_loss` (0 = the paper's objective). Where
+      both are on, it competes with L_sfs, which pins the texture's luma to the shading of a light
+      that is not the scene's: at 10 the network kept L_sfs's luma and moved only its colour towards
+      the painted coat (purple and green coats); at 30 the coat is grey and shaded as in the scene
+      (GHOST-lite v3.3's model card).
     * ``light``: direction l of Eq. (16), see :func:`lambertian_shading` (a list after JSON is fine).
     * ``band_px``: width of the ring of :func:`boundary_loss` (None = all pixels outside the mask).
     """

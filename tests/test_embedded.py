@@ -5,9 +5,11 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from ghost.checkpoint import default_weights_dir
+from ghost.data import open_dataset
 from ghost.downstream import get_depth_model
 from ghost.evaluate import evaluate
 from ghost.pipeline import GhostPipeline
@@ -37,3 +39,18 @@ def test_embedded_ghost_finds_the_glass_and_lowers_mono_lite_errors(tmp_path):
     assert stages["transdino"]["miou"] > 0.8
     assert summary["ghost"]["rmse"] < 0.95 * summary["raw"]["rmse"]
     assert summary["ghost"]["normal_mean"] < 0.95 * summary["raw"]["normal_mean"]
+
+
+def test_embedded_repaint_looks_like_the_painted_coat():
+    """Given the true mask, GeoSemTransNet's texture on the bundled frames is near their painted twins
+    and as grey as that coat. Measured with v3.3: mean L1 0.13, mean chroma (max - min of R, G, B)
+    0.08, the painted twins' 0.04. v3.2's texture (0.19 and 0.27), purple and green where the paper's
+    fixed light disagreed with the scene's, would fail."""
+    pipeline = GhostPipeline.from_pretrained()
+    l1, chroma = [], []
+    for sample in open_dataset(ASSETS / "samples"):
+        inside = pipeline(sample.rgb, mask=sample.mask).textured[sample.mask]
+        l1.append(np.abs(inside - sample.opaque_rgb[sample.mask]).mean())
+        chroma.append((inside.max(axis=1) - inside.min(axis=1)).mean())
+    assert np.mean(l1) < 0.16
+    assert np.mean(chroma) < 0.15

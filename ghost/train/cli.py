@@ -85,7 +85,8 @@ def add_train_arguments(subparsers: argparse._SubParsersAction) -> None:
                            help="weight of an extra binary cross-entropy term (0 = the paper's Dice + IoU)")
         if stage == "geosemtransnet":
             p.add_argument("--opaque-weight", type=float, default=0.0,
-                           help="weight of the extra L1 term towards opaque-rgb-imgs (0 = the paper's objective)")
+                           help="weight of the extra L1 term towards opaque-rgb-imgs (0 = the paper's objective; "
+                                "the embedded GHOST-lite uses 30, see its model card)")
         p.set_defaults(handler=cmd_train)
     exp = stages.add_parser("export", help="write a run's stage weights from its latest checkpoint (e.g. an interrupted run)")
     exp.add_argument("stage", choices=STAGES)
