@@ -41,6 +41,7 @@ SHARED = Path(os.environ.get("GHOST_SHARED_DATA", ROOT.parent / "shared" / "data
 CLEARGRASP = SHARED / "cleargrasp-sample"
 PHOTOS = [CLEARGRASP / "real-val" / "d435" / f"{n}-transparent-rgb-img.jpg" for n in ("000000080", "000000123")]
 SHOWN = re.compile(r"tab (\d+) showed run (\d+) \((\d+)x(\d+)\): (\{.*\})")
+MODELS = "embedded default (GHOST-lite + mono-lite)"  # the server runs with no weight flags
 STAGE_ORDER = ("decode", "queue", "backbone", "transdino", "transdecomp", "dafnet", "geosemtransnet", "depth_raw",
                "depth_ghost", "metrics", "clouds")  # fmt: skip
 
@@ -132,9 +133,7 @@ def main() -> int:
 
     with tempfile.TemporaryDirectory(prefix="ghost-viz-bench-") as tmp:
         tmp = Path(tmp)
-        flags, models = [], "embedded default (GHOST-lite + mono-lite)"
-        if CLEARGRASP.is_dir():
-            flags += ["--data", str(CLEARGRASP)]
+        flags = ["--data", str(CLEARGRASP)] if CLEARGRASP.is_dir() else []
         small = [_photo(PHOTOS[i % len(PHOTOS)], (640, 480), tmp / f"small{i}.jpg", variant=i) for i in range(args.repeats)]
         large = [_photo(p, (1280, 720), tmp / f"large{i}.jpg") for i, p in enumerate(PHOTOS)]
         server = Server(flags, tmp / "sessions")
@@ -174,9 +173,9 @@ def main() -> int:
 
     stages = {k: statistics.median(r["timings"].get(k, 0.0) for r in latency) for k in STAGE_ORDER}
     total = statistics.median(r["timings"]["to_clouds"] for r in latency)
-    report = {"models": models, "latency_640x480_s": total, "stages_s": stages, "runs": len(latency),
+    report = {"models": MODELS, "latency_640x480_s": total, "stages_s": stages, "runs": len(latency),
               "peak_rss_4x1280x720_mb": peak, "rss_after_mb": current}  # fmt: skip
-    print(f"models: {models}")
+    print(f"models: {MODELS}")
     print(f"640x480 upload -> both clouds in the scene, median of {len(latency)}: {total:.3f} s (target <= 1.5 s)")
     print("| stage | median s |\n|---|---|")
     for k, v in stages.items():
