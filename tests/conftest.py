@@ -51,6 +51,12 @@ def synth_val_dir() -> Path:
     return _shared("synth-v1/val")
 
 
+@pytest.fixture(scope="session")
+def shared_renderer() -> Path:
+    """The workplace's Mitsuba renderer, shared/tools/render_scenes.py (beside shared/data)."""
+    return _shared("../tools/render_scenes.py")
+
+
 @pytest.fixture(scope="module")
 def one_thread():
     """Run a module's tiny convolutions on one thread: they gain nothing from a second one, and on a
