@@ -50,16 +50,16 @@ def lookalike_bsdf(rs, rng) -> dict:
 
 def add_lookalikes(rs, min_count: int, max_count: int) -> None:
     """Patch the renderer so that every scene gets min_count..max_count opaque look-alikes."""
-    occupied: list[list] = []
     place_on_table, build_scenes = rs.place_on_table, rs.build_scenes
+    placed: list = []  # the spots build_scenes occupied, as its own list (it is local to build_scenes)
 
-    def recording_place_on_table(mesh, rng, placed):
-        occupied[:] = [placed]
-        return place_on_table(mesh, rng, placed)
+    def recording_place_on_table(mesh, rng, spots):
+        nonlocal placed
+        placed = spots
+        return place_on_table(mesh, rng, spots)
 
     def build_scenes_with_lookalikes(rng, width, height, spp, tmp, hdri_dir=None):
         scenes, camera = build_scenes(rng, width, height, spp, tmp, hdri_dir)
-        placed = occupied[0]
         for i in range(int(rng.integers(min_count, max_count + 1))):
             mesh = place_on_table(rs.transparent_mesh(rng), rng, placed)
             shape = rs.mi_mesh(f"lookalike{i}", mesh, lookalike_bsdf(rs, rng), tmp, uv_scale=float(rng.uniform(3, 8)))
