@@ -119,3 +119,34 @@ def test_mono_export_rebuilds_the_trained_input_width(frames, tmp_path):
     train(task, _config(max_steps=1, checkpoint_every=1), tmp_path, progress=False, log=lambda _: None)
     cmd_export(argparse.Namespace(stage="mono", run=tmp_path, resolution=(96, 128)))
     assert json.loads((tmp_path / "mono-lite" / "config.json").read_text())["config"]["input_width"] == SIZE[1]
+
+
+def test_transdino_fine_tunes_from_the_shipped_weights_directory():
+    """`ghost train transdino --backbone assets/weights/ghost-lite --init assets/weights/ghost-lite`
+    starts from the shipped network, with its (wider than preset) architecture and frozen backbone."""
+    import argparse
+    import dataclasses
+    import json
+
+    from ghost.checkpoint import DEFAULT_WEIGHTS_DIR, load_stages
+    from ghost.train.stages import make_task
+
+    size = (192, 256)
+    val = encode_samples(open_dataset(SHARED_DATA / "synth-v1" / "val")[:4], size)
+    args = argparse.Namespace(stage="transdino", backbone=DEFAULT_WEIGHTS_DIR, init=DEFAULT_WEIGHTS_DIR,
+                              transdecomp_run=None, dafnet_run=None, inputs="gt", val_limit=None, size="lite",
+                              config=None, min_crop=0.5, bce_weight=1.0, resolution=size)
+    task = make_task(args, val, val)
+    backbone, networks, _ = load_stages(DEFAULT_WEIGHTS_DIR)
+
+    assert task.frozen_backbone and list(task.trainable) == ["transdino"]
+    as_json = lambda config: json.loads(json.dumps(dataclasses.asdict(config)))  # tuples and lists alike
+    assert as_json(task.net.config) == as_json(networks["transdino"].config)
+    shipped = networks["transdino"].state_dict()
+    for key, value in task.net.state_dict().items():
+        assert torch.equal(value, shipped[key]), key
+    for key, value in task.backbone.state_dict().items():
+        assert torch.equal(value, backbone.state_dict()[key]), key
+    task.net.eval()
+    with torch.inference_mode():
+        assert task.validate()["val_miou"] > 0.75  # the shipped network segments these frames, not a fresh one

@@ -70,12 +70,12 @@ def add_train_arguments(subparsers: argparse._SubParsersAction) -> None:
                            help="loss weight of the painted objects' pixels relative to the rest")
         if stage != "mono":
             p.add_argument("--backbone", type=Path,
-                           help="a trained transdino run folder: its frozen backbone (and, for --inputs predicted, its masks)")
+                           help="a trained transdino run folder or weights directory: its frozen backbone (and, for --inputs predicted, its masks)")
             p.add_argument("--inputs", choices=("gt", "predicted"), default="gt",
                            help="train on ground-truth inputs (default) or on the predictions of --weights' earlier stages")
             p.add_argument("--transdecomp-run", type=Path, help="a trained transdecomp run folder (alpha and F inputs)")
             p.add_argument("--dafnet-run", type=Path, help="a trained dafnet run folder (normals, for --inputs predicted)")
-            p.add_argument("--init", type=Path, help="start from this run folder's weights (fine-tuning)")
+            p.add_argument("--init", type=Path, help="start from this run folder's or weights directory's weights (fine-tuning)")
             p.add_argument("--config", type=_config_item, action="append", metavar="FIELD=JSON",
                            help="override one field of the stage's preset config, e.g. resnet_depths=[2,2,2,2] (repeatable)")
             p.add_argument("--min-crop", type=float, default=0.75,

@@ -7,7 +7,8 @@ backbone from the TransDINO run). ``--inputs predicted`` instead feeds a stage i
 predictions (TransDINO's mask, DAF-Net's normals), for fine-tuning on what the cascade really gives.
 
 A run folder holds ``<stage>.safetensors`` + ``<stage>.json`` (config and provenance); the TransDINO run
-also ``backbone.safetensors`` + ``backbone.json``. ``assemble`` turns four run folders into a GHOST
+also ``backbone.safetensors`` + ``backbone.json``. Wherever a run folder is read, a GHOST weights
+directory (a manifest and its safetensors) also serves. ``assemble`` turns four run folders into a GHOST
 weights directory with :func:`ghost.checkpoint.save_stages`.
 """
 
@@ -24,7 +25,7 @@ from torch.nn import functional as F
 
 from ghost import losses
 from ghost.backbones import LiteBackbone
-from ghost.checkpoint import LITE_BACKBONE_DIM, load_module, save_module, save_stages
+from ghost.checkpoint import INIT_ONLY_FIELDS, LITE_BACKBONE_DIM, MANIFEST, load_module, load_stages, save_module, save_stages
 from ghost.models.registry import NETWORKS, build_network, preset_config
 from ghost.models.transdecomp import reconstruct
 from ghost.pipeline import MASK_THRESHOLD  # validation cuts at the pipeline's default, whatever a manifest ships
@@ -47,6 +48,17 @@ def save_run_stage(out: Path, name: str, module: nn.Module, provenance: dict, co
 
 
 def load_run_stage(run: Path, name: str) -> tuple[nn.Module, dict]:
+    """One frozen stage of a run folder, or of a GHOST weights directory such as the shipped
+    ``assets/weights/ghost-lite`` (so that its stages can be fine-tuned or trained upon)."""
+    if (run / MANIFEST).is_file():
+        backbone, networks, manifest = load_stages(run)
+        module = backbone if name == "backbone" else networks[name]
+        if name == "backbone":
+            config, provenance = manifest["backbone"], manifest["provenance"]
+        else:
+            config = manifest["stages"][name]["config"]
+            provenance = manifest["provenance"].get("stages", {}).get(name, manifest["provenance"])
+        return module.eval().requires_grad_(False), {"provenance": provenance, "config": config}
     info_path = run / f"{name}.json"
     if not info_path.is_file():
         raise FileNotFoundError(f"{run} has no trained {name} ({info_path} is missing); train it first")
@@ -339,8 +351,13 @@ def make_task(args, train_cache, val_cache) -> StageTask:
             flag = "--backbone" if name in ("backbone", "transdino") else f"--{name}-run"
             raise SystemExit(f"ghost train {args.stage} needs a trained {name}: pass {flag} RUN_FOLDER")
         upstream[name], _ = load_run_stage(run, name)
+    overrides = dict(args.config or [])
+    if args.init is not None:
+        # Fine-tuning keeps the architecture it starts from; --config still changes a field on top.
+        _, info = load_run_stage(args.init, args.stage)
+        overrides = {**{k: v for k, v in info["config"].items() if k not in INIT_ONLY_FIELDS}, **overrides}
     kwargs = dict(upstream=upstream, inputs=args.inputs, val_limit=args.val_limit, net_size=args.size,
-                  config_overrides=dict(args.config or []), min_crop=args.min_crop)
+                  config_overrides=overrides, min_crop=args.min_crop)
     if args.stage == "geosemtransnet":
         kwargs["opaque_weight"] = args.opaque_weight
     if args.stage == "transdino":
