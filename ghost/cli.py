@@ -140,6 +140,12 @@ def build_parser() -> argparse.ArgumentParser:
     add_eval_arguments(evaluate)
     evaluate.set_defaults(handler=cmd_eval)
 
+    from ghost.compare import add_compare_arguments, run_compare_command
+
+    compare = commands.add_parser("compare", help="pair two `ghost eval` outputs frame by frame (mean difference ± SE)")
+    add_compare_arguments(compare)
+    compare.set_defaults(handler=run_compare_command)
+
     from ghost.prepare import add_prepare_arguments, run_prepare_command
 
     prepare = commands.add_parser("prepare", help="write raw + GHOST images for depth computed elsewhere")

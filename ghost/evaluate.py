@@ -15,8 +15,9 @@ out of every row, so that the rows compare the same frames.
 
 Files written to ``out``: summary.json (row -> metrics; NaN as null), summary.md (Table 2's layout),
 summary.csv, frames.csv (one line per frame and row, with the alignment's scale and shift, and one
-line with the error for a failed frame) and stages.json (per-stage scores of the pipeline against
-the ground truth: TransDINO mIoU, DAF-Net normals, TransDecomp reconstruction L1).
+line with the error for a failed frame), stages.json (per-stage scores of the pipeline against
+the ground truth: TransDINO mIoU, DAF-Net normals, TransDecomp reconstruction L1) and stages.csv
+(the same per frame). ``ghost compare`` pairs two such folders frame by frame (ghost.compare).
 """
 
 from __future__ import annotations
@@ -114,6 +115,7 @@ def evaluate(
     rows: dict[str, list[dict[str, float]]] = {}
     stages: dict[str, list[dict[str, float]]] = {}
     lines: list[dict[str, Any]] = []
+    stage_lines: list[dict[str, Any]] = []
     failures: list[tuple[str, str]] = []
     bar = tqdm(range(len(frames)), desc="ghost eval", unit="frame", disable=not progress, file=sys.stderr)
     for index in bar:
@@ -135,6 +137,8 @@ def evaluate(
             lines.append({"frame": name, "row": row, "scale": scale, "shift": shift, **values, "error": ""})
         for stage, values in stage_scores.items():
             stages.setdefault(stage, []).append(values)
+        if stage_scores:
+            stage_lines.append({"frame": name, **stage_columns(stage_scores)})
 
     summary = {row: mean_metrics(rows[row]) for row in ROW_ORDER if row in rows}
     stage_summary = {stage: mean_metrics(values) for stage, values in stages.items()}
@@ -157,6 +161,8 @@ def evaluate(
     write_csv(out / "frames.csv", lines, frame_columns)
     if stage_summary:
         write_json(out / "stages.json", stage_summary)
+        columns = list(dict.fromkeys(k for line in stage_lines for k in line))
+        write_csv(out / "stages.csv", stage_lines, columns)
     return summary
 
 
@@ -242,6 +248,11 @@ def stage_metrics(layers: Any, sample: Sample) -> dict[str, dict[str, float]]:
         error = np.abs(recon - sample.rgb)[sample.mask]
         out["transdecomp"] = {"l1": float(error.mean()) if error.size else float("nan")}
     return out
+
+
+def stage_columns(stage_scores: dict[str, dict[str, float]]) -> dict[str, float]:
+    """One frame's stage scores as flat ``<stage>_<metric>`` columns (a line of stages.csv)."""
+    return {f"{stage}_{key}": value for stage, values in stage_scores.items() for key, value in values.items()}
 
 
 def mean_metrics(values: list[dict[str, float]]) -> dict[str, float]:
