@@ -150,3 +150,18 @@ def test_transdino_fine_tunes_from_the_shipped_weights_directory():
     task.net.eval()
     with torch.inference_mode():
         assert task.validate()["val_miou"] > 0.75  # the shipped network segments these frames, not a fresh one
+
+
+def test_assembling_the_shipped_weights_directory_reproduces_it(tmp_path):
+    """Every stage read from a weights directory (not a run folder) keeps its weights, config,
+    provenance and run-time settings: the same four files, hash for hash, and the same manifest."""
+    import json
+
+    from ghost.checkpoint import DEFAULT_WEIGHTS_DIR
+    from ghost.train.stages import assemble
+
+    shipped = json.loads((DEFAULT_WEIGHTS_DIR / "manifest.json").read_text())
+    stages = dict.fromkeys(("transdino", "transdecomp", "dafnet", "geosemtransnet"), DEFAULT_WEIGHTS_DIR)
+    assemble(stages, tmp_path, fp16=True, mask_size=tuple(shipped["mask_size"]), mirror_mask=shipped["mirror_mask"],
+             mask_threshold=shipped["mask_threshold"])
+    assert json.loads((tmp_path / "manifest.json").read_text()) == shipped
