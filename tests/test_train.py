@@ -165,3 +165,31 @@ def test_assembling_the_shipped_weights_directory_reproduces_it(tmp_path):
     assemble(stages, tmp_path, fp16=True, mask_size=tuple(shipped["mask_size"]), mirror_mask=shipped["mirror_mask"],
              mask_threshold=shipped["mask_threshold"])
     assert json.loads((tmp_path / "manifest.json").read_text()) == shipped
+
+
+def test_average_runs_is_the_mean_of_their_weights(frames, tmp_path):
+    from ghost.checkpoint import DEFAULT_WEIGHTS_DIR
+    from ghost.train.stages import average_runs, load_run_stage
+
+    for seed in (0, 1):
+        (tmp_path / f"run{seed}").mkdir()
+        _task(frames, seed=seed).export(tmp_path / f"run{seed}", {"trained": True, "steps": 10 + seed})
+    average_runs([tmp_path / "run0", tmp_path / "run1"], "transdecomp", tmp_path / "mean")
+    (a, _), (b, _), (mean, info) = (load_run_stage(tmp_path / r, "transdecomp") for r in ("run0", "run1", "mean"))
+    for key, value in mean.state_dict().items():
+        if value.is_floating_point():
+            torch.testing.assert_close(value, (a.state_dict()[key] + b.state_dict()[key]) / 2)
+    assert info["provenance"]["steps"] == 21 and len(info["provenance"]["averaged"]) == 2
+
+    # TransDINO from weights directories: the frozen backbone comes along, unchanged.
+    average_runs([DEFAULT_WEIGHTS_DIR, DEFAULT_WEIGHTS_DIR], "transdino", tmp_path / "td")
+    shipped, _ = load_run_stage(DEFAULT_WEIGHTS_DIR, "backbone")
+    kept, _ = load_run_stage(tmp_path / "td", "backbone")
+    assert all(torch.equal(v, shipped.state_dict()[k]) for k, v in kept.state_dict().items())
+
+    torch.manual_seed(0)
+    narrow = TransDecompTask(frames, frames, SIZE, upstream={}, config_overrides={"encoder_channels": [4, 8, 16, 32]})
+    (tmp_path / "narrow").mkdir()
+    narrow.export(tmp_path / "narrow", {"trained": True})
+    with pytest.raises(SystemExit, match="differ in architecture"):
+        average_runs([tmp_path / "run0", tmp_path / "narrow"], "transdecomp", tmp_path / "bad")

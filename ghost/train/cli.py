@@ -105,6 +105,11 @@ def add_train_arguments(subparsers: argparse._SubParsersAction) -> None:
                      help="record in the manifest that the pipeline averages TransDINO with its run on the mirrored image")
     asm.add_argument("--mask-threshold", type=float, help="TransDINO's probability above which a pixel is glass (default 0.5)")
     asm.set_defaults(handler=cmd_assemble)
+    avg = stages.add_parser("average", help="a run folder whose network is the mean of several runs' weights")
+    avg.add_argument("--stage", choices=STAGES[:4], required=True)
+    avg.add_argument("runs", type=Path, nargs="+", help="run folders (or weights directories) fine-tuned from one start")
+    avg.add_argument("--out", type=Path, required=True)
+    avg.set_defaults(handler=cmd_average)
 
 
 def _load_caches(paths: list[Path], size: tuple[int, int], cache: Path):
@@ -210,6 +215,13 @@ def cmd_assemble(args: argparse.Namespace) -> int:
                     mirror_mask=args.mirror_mask, mask_threshold=args.mask_threshold)
     print(f"wrote {root}")
     print(json.dumps(json.loads((root / "manifest.json").read_text())["provenance"], indent=2))
+    return 0
+
+
+def cmd_average(args: argparse.Namespace) -> int:
+    from ghost.train.stages import average_runs
+
+    print(f"wrote {average_runs(args.runs, args.stage, args.out)}")
     return 0
 
 

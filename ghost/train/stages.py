@@ -8,7 +8,8 @@ predictions (TransDINO's mask, DAF-Net's normals), for fine-tuning on what the c
 
 A run folder holds ``<stage>.safetensors`` + ``<stage>.json`` (config and provenance); the TransDINO run
 also ``backbone.safetensors`` + ``backbone.json``. Wherever a run folder is read, a GHOST weights
-directory (a manifest and its safetensors) also serves. ``assemble`` turns four run folders into a GHOST
+directory (a manifest and its safetensors) also serves. ``average_runs`` writes a run folder whose
+network is the mean of several runs' weights. ``assemble`` turns four run folders into a GHOST
 weights directory with :func:`ghost.checkpoint.save_stages`.
 """
 
@@ -369,6 +370,38 @@ def make_task(args, train_cache, val_cache) -> StageTask:
         if args.stage == "transdino" and not task.frozen_backbone and (args.init / "backbone.safetensors").is_file():
             load_module(task.backbone, args.init / "backbone.safetensors")
     return task
+
+
+def average_runs(runs: list[Path], stage: str, out: Path) -> Path:
+    """A run folder whose ``stage`` network is the mean of the runs' weights (a "model soup").
+
+    Meant for runs fine-tuned from one starting point, which stay close enough in weight space for
+    their mean to be a network too; BatchNorm statistics are averaged like the weights. The
+    TransDINO runs' frozen backbone must be the same in all of them and is kept.
+    """
+    if len(runs) < 2:
+        raise SystemExit("ghost train average needs two runs or more")
+    loaded = [load_run_stage(run, stage) for run in runs]
+    configs = [json.dumps(info["config"], sort_keys=True) for _, info in loaded]
+    if len(set(configs)) > 1:
+        raise SystemExit(f"ghost train average: the {stage} networks of {', '.join(map(str, runs))} differ in architecture")
+    states = [module.state_dict() for module, _ in loaded]
+    mean = {key: (sum(state[key].double() for state in states) / len(states)).to(value.dtype)
+            if value.is_floating_point() else value for key, value in states[0].items()}
+    network = loaded[0][0]
+    network.load_state_dict(mean)
+    out.mkdir(parents=True, exist_ok=True)
+    provenance = {**loaded[0][1]["provenance"], "averaged": [str(run) for run in runs],
+                  "steps": sum(info["provenance"].get("steps", 0) for _, info in loaded),
+                  "wall_time_s": round(sum(info["provenance"].get("wall_time_s", 0.0) for _, info in loaded), 1)}
+    save_run_stage(out, stage, network, provenance, network.config)
+    if stage == "transdino":
+        backbones = [load_run_stage(run, "backbone")[0].state_dict() for run in runs]
+        if any(not torch.equal(b[key], backbones[0][key]) for b in backbones[1:] for key in backbones[0]):
+            raise SystemExit("ghost train average: the TransDINO runs were trained on different frozen backbones")
+        backbone, info = load_run_stage(runs[0], "backbone")
+        save_run_stage(out, "backbone", backbone, info["provenance"], BackboneSpec(backbone.dim, tuple(backbone.widths)))
+    return out
 
 
 def assemble(runs: dict[str, Path], out: Path, *, fp16: bool = False, model_size: tuple[int, int] | None = None,
