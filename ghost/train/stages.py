@@ -53,11 +53,10 @@ def load_run_stage(run: Path, name: str) -> tuple[nn.Module, dict]:
     ``assets/weights/ghost-lite`` (so that its stages can be fine-tuned or trained upon)."""
     if (run / MANIFEST).is_file():
         backbone, networks, manifest = load_stages(run)
-        module = backbone if name == "backbone" else networks[name]
         if name == "backbone":
-            config, provenance = manifest["backbone"], manifest["provenance"]
+            module, config, provenance = backbone, manifest["backbone"], manifest["provenance"]
         else:
-            config = manifest["stages"][name]["config"]
+            module, config = networks[name], manifest["stages"][name]["config"]
             provenance = manifest["provenance"].get("stages", {}).get(name, manifest["provenance"])
         return module.eval().requires_grad_(False), {"provenance": provenance, "config": config}
     info_path = run / f"{name}.json"
@@ -385,6 +384,11 @@ def average_runs(runs: list[Path], stage: str, out: Path) -> Path:
     configs = [json.dumps(info["config"], sort_keys=True) for _, info in loaded]
     if len(set(configs)) > 1:
         raise SystemExit(f"ghost train average: the {stage} networks of {', '.join(map(str, runs))} differ in architecture")
+    if stage == "transdino":  # checked before anything is written
+        (backbone, backbone_info), *others = [load_run_stage(run, "backbone") for run in runs]
+        reference = backbone.state_dict()
+        if any(not torch.equal(other.state_dict()[key], value) for other, _ in others for key, value in reference.items()):
+            raise SystemExit("ghost train average: the TransDINO runs were trained on different frozen backbones")
     states = [module.state_dict() for module, _ in loaded]
     mean = {key: (sum(state[key].double() for state in states) / len(states)).to(value.dtype)
             if value.is_floating_point() else value for key, value in states[0].items()}
@@ -396,11 +400,7 @@ def average_runs(runs: list[Path], stage: str, out: Path) -> Path:
                   "wall_time_s": round(sum(info["provenance"].get("wall_time_s", 0.0) for _, info in loaded), 1)}
     save_run_stage(out, stage, network, provenance, network.config)
     if stage == "transdino":
-        backbones = [load_run_stage(run, "backbone")[0].state_dict() for run in runs]
-        if any(not torch.equal(b[key], backbones[0][key]) for b in backbones[1:] for key in backbones[0]):
-            raise SystemExit("ghost train average: the TransDINO runs were trained on different frozen backbones")
-        backbone, info = load_run_stage(runs[0], "backbone")
-        save_run_stage(out, "backbone", backbone, info["provenance"], BackboneSpec(backbone.dim, tuple(backbone.widths)))
+        save_run_stage(out, "backbone", backbone, backbone_info["provenance"], BackboneSpec(backbone.dim, tuple(backbone.widths)))
     return out
 
 
