@@ -143,25 +143,32 @@ def load_stages(root: str | Path, *, dinov3: str | Path | None = None) -> tuple[
     """
     root = Path(root)
     manifest = read_manifest(root)
-    backbone_spec = dict(manifest["backbone"])
-    if dinov3 is not None:
-        backbone_spec = {"kind": "dinov3", "path": str(Path(dinov3).resolve())}
-    backbone = build_backbone(backbone_spec, root)
-    if backbone_spec["kind"] == "lite":
+    backbone_spec = None if dinov3 is None else {"kind": "dinov3", "path": str(Path(dinov3).resolve())}
+    backbone = load_backbone(root, manifest, backbone_spec)
+    return backbone, {name: load_network(root, manifest, name) for name in NETWORKS}, manifest
+
+
+def load_backbone(root: Path, manifest: dict[str, Any], spec: dict[str, Any] | None = None) -> nn.Module:
+    """The backbone of a weights directory (``spec`` overrides the manifest's), in eval mode."""
+    spec = dict(manifest["backbone"]) if spec is None else spec
+    backbone = build_backbone(spec, root)
+    if spec["kind"] == "lite":
         load_module(backbone, root / BACKBONE_FILE, manifest.get("sha256", {}).get(BACKBONE_FILE))
-    networks = {}
-    for name in NETWORKS:
-        entry = manifest["stages"].get(name)
-        if entry is None:
-            raise CheckpointError(f"{root / MANIFEST} has no entry for stage {name!r}")
-        config = {**entry["config"], **{key: None for key in INIT_ONLY_FIELDS if key in entry["config"]}}
-        try:
-            network = build_network(name, config)
-        except TypeError as error:
-            raise CheckpointError(f"{root / MANIFEST}: the config of stage {name!r} is invalid: {error}") from error
-        load_module(network, root / entry["file"], manifest.get("sha256", {}).get(entry["file"]))
-        networks[name] = network.eval()
-    return backbone.eval(), networks, manifest
+    return backbone.eval()
+
+
+def load_network(root: Path, manifest: dict[str, Any], name: str) -> nn.Module:
+    """One of the four networks of a weights directory, checked against the manifest, in eval mode."""
+    entry = manifest["stages"].get(name)
+    if entry is None:
+        raise CheckpointError(f"{root / MANIFEST} has no entry for stage {name!r}")
+    config = {**entry["config"], **{key: None for key in INIT_ONLY_FIELDS if key in entry["config"]}}
+    try:
+        network = build_network(name, config)
+    except TypeError as error:
+        raise CheckpointError(f"{root / MANIFEST}: the config of stage {name!r} is invalid: {error}") from error
+    load_module(network, root / entry["file"], manifest.get("sha256", {}).get(entry["file"]))
+    return network.eval()
 
 
 def save_stages(

@@ -26,7 +26,8 @@ from torch.nn import functional as F
 
 from ghost import losses
 from ghost.backbones import LiteBackbone
-from ghost.checkpoint import INIT_ONLY_FIELDS, LITE_BACKBONE_DIM, MANIFEST, load_module, load_stages, save_module, save_stages
+from ghost.checkpoint import (INIT_ONLY_FIELDS, LITE_BACKBONE_DIM, MANIFEST, load_backbone, load_module, load_network,
+                              read_manifest, save_module, save_stages)
 from ghost.models.registry import NETWORKS, build_network, preset_config
 from ghost.models.transdecomp import reconstruct
 from ghost.pipeline import MASK_THRESHOLD  # validation cuts at the pipeline's default, whatever a manifest ships
@@ -51,14 +52,14 @@ def save_run_stage(out: Path, name: str, module: nn.Module, provenance: dict, co
 def load_run_stage(run: Path, name: str) -> tuple[nn.Module, dict]:
     """One frozen stage of a run folder, or of a GHOST weights directory such as the shipped
     ``assets/weights/ghost-lite`` (so that its stages can be fine-tuned or trained upon)."""
-    if (run / MANIFEST).is_file():
-        backbone, networks, manifest = load_stages(run)
+    if (run / MANIFEST).is_file():  # only the one stage asked for is read
+        manifest = read_manifest(run)
         if name == "backbone":
-            module, config, provenance = backbone, manifest["backbone"], manifest["provenance"]
+            module, config, provenance = load_backbone(run, manifest), manifest["backbone"], manifest["provenance"]
         else:
-            module, config = networks[name], manifest["stages"][name]["config"]
+            module, config = load_network(run, manifest, name), manifest["stages"][name]["config"]
             provenance = manifest["provenance"].get("stages", {}).get(name, manifest["provenance"])
-        return module.eval().requires_grad_(False), {"provenance": provenance, "config": config}
+        return module.requires_grad_(False), {"provenance": provenance, "config": config}
     info_path = run / f"{name}.json"
     if not info_path.is_file():
         raise FileNotFoundError(f"{run} has no trained {name} ({info_path} is missing); train it first")
