@@ -70,8 +70,15 @@ def save_module(module: nn.Module, path: Path, *, dtype: torch.dtype | None = No
     return _sha256(path)
 
 
-def load_module(module: nn.Module, path: Path, expected_sha256: str | None = None) -> nn.Module:
-    """Load safetensors weights into ``module``, checking the hash, every key and every shape."""
+def load_module(
+    module: nn.Module, path: Path, expected_sha256: str | None = None, *, grown: tuple[str, ...] = ()
+) -> nn.Module:
+    """Load safetensors weights into ``module``, checking the hash, every key and every shape.
+
+    ``grown`` names submodules that the file may lack because ``module`` is the saved network with
+    those blocks added (fine-tuning a grown network): they keep their initialisation. Every other
+    tensor must be in the file.
+    """
     if not path.is_file():
         raise CheckpointError(f"missing weights file {path}")
     if expected_sha256 is not None and _sha256(path) != expected_sha256:
@@ -84,7 +91,7 @@ def load_module(module: nn.Module, path: Path, expected_sha256: str | None = Non
     except (SafetensorError, OSError) as error:
         raise CheckpointError(f"{path} is not a readable safetensors file: {error}") from error
     own = module.state_dict()
-    missing = sorted(set(own) - set(tensors))
+    missing = sorted(k for k in set(own) - set(tensors) if not k.startswith(tuple(f"{name}." for name in grown)))
     unexpected = sorted(set(tensors) - set(own))
     if missing or unexpected:
         raise CheckpointError(
@@ -97,7 +104,7 @@ def load_module(module: nn.Module, path: Path, expected_sha256: str | None = Non
                 f"{path}: tensor {key!r} has shape {tuple(value.shape)}, the network expects "
                 f"{tuple(own[key].shape)} (was the manifest's config edited?)"
             )
-    module.load_state_dict({k: v.to(own[k].dtype) for k, v in tensors.items()}, strict=True)
+    module.load_state_dict({k: v.to(own[k].dtype) for k, v in tensors.items()}, strict=not grown)
     return module
 
 

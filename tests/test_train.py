@@ -7,7 +7,7 @@ import torch
 from conftest import REQUIRE_SHARED_DATA, SHARED_DATA
 
 from ghost.data import open_dataset
-from ghost.train.cache import encode_samples
+from ghost.train.cache import decode, encode_samples
 from ghost.train.loop import TrainConfig, cosine_lr, train
 from ghost.train.stages import TransDecompTask
 
@@ -150,6 +150,35 @@ def test_transdino_fine_tunes_from_the_shipped_weights_directory():
     task.net.eval()
     with torch.inference_mode():
         assert task.validate()["val_miou"] > 0.75  # the shipped network segments these frames, not a fresh one
+
+
+def test_transdino_grows_an_image_guided_refinement_from_the_shipped_weights():
+    """`--init assets/weights/ghost-lite --config image_skip_channels=8` fine-tunes the shipped
+    TransDINO with the refinement block added: every shipped tensor is loaded, the new block starts
+    as the identity, so the grown network predicts what the shipped one predicts, and it trains."""
+    import argparse
+
+    from ghost.checkpoint import DEFAULT_WEIGHTS_DIR, load_stages
+    from ghost.train.stages import make_task
+
+    size = (192, 256)
+    val = encode_samples(open_dataset(SHARED_DATA / "synth-v1" / "val")[:2], size)
+    args = argparse.Namespace(stage="transdino", backbone=DEFAULT_WEIGHTS_DIR, init=DEFAULT_WEIGHTS_DIR,
+                              transdecomp_run=None, dafnet_run=None, inputs="gt", val_limit=None, size="lite",
+                              config=[("image_skip_channels", 8)], min_crop=0.5, bce_weight=1.0, resolution=size)
+    task = make_task(args, val, val)
+    backbone, networks, _ = load_stages(DEFAULT_WEIGHTS_DIR)
+    shipped = networks["transdino"].eval()
+
+    assert task.net.config.image_skip_channels == 8 and task.net.refine is not None
+    rgb = decode("rgb", val["rgb"][:2])
+    with torch.inference_mode():
+        features = backbone.eval()(rgb)
+        torch.testing.assert_close(task.net.eval()(rgb, features), shipped(rgb, features), atol=1e-4, rtol=0)
+    task.net.train()
+    loss, _ = task.loss(torch.arange(2), torch.Generator().manual_seed(0))
+    loss.backward()
+    assert task.net.refine.residual[-1].weight.grad.abs().sum() > 0  # the zero-initialised scale learns
 
 
 def test_assembling_the_shipped_weights_directory_reproduces_it(tmp_path):

@@ -227,3 +227,13 @@ def test_classification_checkpoint_layout_loads(tmp_path) -> None:
     loaded = TransDINO(dataclasses.replace(cfg, resnet_weights=str(tmp_path))).resnet
     stem = classifier.resnet.embedder.embedder.convolution.weight
     assert torch.equal(loaded.embedder.embedder.convolution.weight, stem)
+
+
+def test_image_guided_refinement_starts_as_the_identity(lite: TransDINO) -> None:
+    """Adding the refinement block to a trained TransDINO changes no prediction until it trains."""
+    refined = TransDINO(dataclasses.replace(lite.config, image_skip_channels=8))
+    missing, unexpected = refined.load_state_dict(lite.state_dict(), strict=False)
+    assert not unexpected and missing and all(key.startswith("refine.") for key in missing)
+    rgb, dino = torch.rand(2, 3, 64, 96), _dino(2, 64, 96)
+    with torch.inference_mode():
+        torch.testing.assert_close(refined.eval()(rgb, dino), lite(rgb, dino), atol=1e-5, rtol=0)

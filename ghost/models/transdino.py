@@ -56,6 +56,12 @@ class TransDINOConfig:
             upsample without a skip (the ResNet has none finer than stride 4). When the last block is
             coarser than stride 1, the head's logits are upsampled bilinearly to the input size.
         decoder_convs: 3x3 conv + BN + ReLU layers per decoder block ("stacked convolutions").
+        image_skip_channels: width of a full-resolution image stream for an
+            :class:`ImageGuidedRefinement` after the decoder; 0 (the paper's decoder, the default)
+            leaves it out. Not in the paper: the ResNet's finest skip is at stride 4, and on
+            synth-v1/val the pixels within 2 px of the true outline cost GHOST-lite v3.3 3.7 points of
+            mIoU (an oracle that corrects only them lifts 0.868 to 0.905), far more than the stride-2
+            output alone explains (the true masks taken to 3/4 resolution and back keep 0.99).
     """
 
     dino_dim: int = 384
@@ -70,6 +76,7 @@ class TransDINOConfig:
     fusion_depthwise: bool = False
     decoder_channels: tuple[int, ...] = (256, 128, 64, 64, 32, 16)
     decoder_convs: int = 2
+    image_skip_channels: int = 0
 
     @classmethod
     def preset(cls, size: Literal["lite", "full"], dino_dim: int) -> TransDINOConfig:
@@ -292,6 +299,32 @@ class TransDINODecoder(nn.Module):
         return x
 
 
+class ImageGuidedRefinement(nn.Module):
+    """The decoder's features brought to the input's resolution and corrected there from the image.
+
+    x_1 = up(x) + R([up(x), E(image)]): ``up`` is bilinear, E two 3x3 conv + BN + ReLU on the
+    normalised RGB at stride 1, R a 3x3 conv + BN + ReLU then a 3x3 conv + BN whose scale starts at
+    0. So the block is the identity at initialisation: the 1x1 head commutes with bilinear
+    upsampling, and a trained TransDINO given this block predicts exactly what it predicted before,
+    until fine-tuning teaches R to move the outline onto the image's own edges.
+    """
+
+    def __init__(self, channels: int, image_channels: int) -> None:
+        super().__init__()
+        self.image_encoder = nn.Sequential(_conv_bn_relu(3, image_channels), _conv_bn_relu(image_channels, image_channels))
+        last_norm = nn.BatchNorm2d(channels)
+        nn.init.zeros_(last_norm.weight)
+        self.residual = nn.Sequential(
+            _conv_bn_relu(channels + image_channels, channels),
+            nn.Conv2d(channels, channels, 3, padding=1, bias=False),
+            last_norm,
+        )
+
+    def forward(self, x: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
+        x = F.interpolate(x, size=image.shape[-2:], mode="bilinear", align_corners=False)
+        return x + self.residual(torch.cat([x, self.image_encoder(image)], dim=1))
+
+
 class TransDINO(nn.Module):
     """Transparent-object segmentation (Sec. 3.2).
 
@@ -316,11 +349,13 @@ class TransDINO(nn.Module):
         self.decoder = TransDINODecoder(
             2 * c_u, tuple(config.resnet_hidden_sizes), tuple(config.decoder_channels), config.decoder_convs
         )
+        self.refine = (ImageGuidedRefinement(config.decoder_channels[-1], config.image_skip_channels)
+                       if config.image_skip_channels else None)
         self.head = nn.Conv2d(config.decoder_channels[-1], 1, 1)
 
-    def encode_rgb(self, rgb: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    def encode_rgb(self, normalised: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """F_rgb^1..4, strides 4, 8, 16, 32 (hidden state 0 is the stem, not a stage)."""
-        out = self.resnet(pixel_values=(rgb - self.mean) / self.std, output_hidden_states=True)
+        out = self.resnet(pixel_values=normalised, output_hidden_states=True)
         return tuple(out.hidden_states[1:5])
 
     def forward(self, rgb: torch.Tensor, dino: DinoFeatures) -> torch.Tensor:
@@ -329,7 +364,8 @@ class TransDINO(nn.Module):
             raise ValueError(f"TransDINO needs H and W divisible by 32, got {h}x{w}")
         if dino.dim != self.config.dino_dim:
             raise ValueError(f"TransDINO was built for {self.config.dino_dim}-channel DINO features, got {dino.dim}")
-        f_rgb = self.encode_rgb(rgb)
+        normalised = (rgb - self.mean) / self.std
+        f_rgb = self.encode_rgb(normalised)
         f_sem = self.semantic_encoder(dino.patch)
         if f_sem.shape[-2:] != f_rgb[3].shape[-2:]:
             raise ValueError(
@@ -338,7 +374,10 @@ class TransDINO(nn.Module):
             )
         f_refine = self.trans_fusion(f_rgb[3], f_sem)
         f_out = self.fusion(torch.cat([f_refine, f_sem], dim=1))
-        logits = self.head(self.decoder(f_out, f_rgb))
+        decoded = self.decoder(f_out, f_rgb)
+        if self.refine is not None:
+            decoded = self.refine(decoded, normalised)
+        logits = self.head(decoded)
         if logits.shape[-2:] != (h, w):
             logits = F.interpolate(logits, size=(h, w), mode="bilinear", align_corners=False)
         return logits
@@ -348,6 +387,7 @@ __all__ = [
     "ChannelAttention",
     "DecoderBlock",
     "FusionBlock",
+    "ImageGuidedRefinement",
     "SemanticEncoder",
     "TransDINO",
     "TransDINOConfig",

@@ -328,6 +328,9 @@ class GeoSemTransNetTask(StageTask):
         return {"val_opaque_l1": l1 / n, "val_paper_loss": paper / n}
 
 
+# Config fields that add a block which starts as the identity: ``--init`` from a network without
+# it (the field 0 there) loads every other tensor and leaves the block at its initialisation.
+GROWN_BLOCKS = {"transdino": {"image_skip_channels": "refine"}}
 TASKS = {"transdino": TransDINOTask, "transdecomp": TransDecompTask, "dafnet": DAFNetTask, "geosemtransnet": GeoSemTransNetTask}
 # What each stage needs from earlier runs, with ground-truth inputs and with predicted ones. TransDINO
 # has no inputs to predict; it takes a frozen backbone only when --backbone names one.
@@ -356,7 +359,8 @@ def make_task(args, train_cache, val_cache) -> StageTask:
     if args.init is not None:
         # Fine-tuning keeps the architecture it starts from; --config still changes a field on top.
         _, info = load_run_stage(args.init, args.stage)
-        overrides = {**{k: v for k, v in info["config"].items() if k not in INIT_ONLY_FIELDS}, **overrides}
+        init_config = info["config"]
+        overrides = {**{k: v for k, v in init_config.items() if k not in INIT_ONLY_FIELDS}, **overrides}
     kwargs = dict(upstream=upstream, inputs=args.inputs, val_limit=args.val_limit, net_size=args.size,
                   config_overrides=overrides, min_crop=args.min_crop)
     if args.stage == "geosemtransnet":
@@ -365,8 +369,10 @@ def make_task(args, train_cache, val_cache) -> StageTask:
         kwargs["bce_weight"] = args.bce_weight
     task = TASKS[args.stage](train_cache, val_cache, args.resolution, **kwargs)
     if args.init is not None:
+        grown = tuple(block for field, block in GROWN_BLOCKS.get(args.stage, {}).items()
+                      if overrides.get(field) and not init_config.get(field))
         for name, module in task.trainable.items():
-            load_module(module, args.init / f"{name}.safetensors")
+            load_module(module, args.init / f"{name}.safetensors", grown=grown if name == args.stage else ())
         if args.stage == "transdino" and not task.frozen_backbone and (args.init / "backbone.safetensors").is_file():
             load_module(task.backbone, args.init / "backbone.safetensors")
     return task
