@@ -229,7 +229,8 @@ def score_prediction(
 def stage_metrics(layers: Any, sample: Sample) -> dict[str, dict[str, float]]:
     """Each GHOST stage against the ground truth the sample has.
 
-    transdino: ``miou``, ``iou``, ``precision`` and ``recall`` of layers.mask vs the gt mask; dafnet:
+    transdino: ``miou``, ``iou``, ``precision`` and ``recall`` of layers.mask vs the gt mask, and
+    the two mIoUs of :func:`ghost.metrics.mask_error_breakdown` (where its errors lie); dafnet:
     ``normal_metrics`` of layers.normal inside the gt mask; transdecomp: ``l1`` = mean over the gt
     mask and the three channels of |alpha F + (1 - alpha) B - I| with the true background B (frames
     that have one).
@@ -237,7 +238,7 @@ def stage_metrics(layers: Any, sample: Sample) -> dict[str, dict[str, float]]:
     precision, recall = metrics.mask_precision_recall(layers.mask, sample.mask)
     segmentation = {
         "miou": metrics.miou(layers.mask, sample.mask), "iou": metrics.mask_iou(layers.mask, sample.mask),
-        "precision": precision, "recall": recall,
+        "precision": precision, "recall": recall, **metrics.mask_error_breakdown(layers.mask, sample.mask),
     }
     out = {"transdino": segmentation}
     if sample.normals is not None:

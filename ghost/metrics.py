@@ -127,6 +127,32 @@ def miou(pred: np.ndarray, gt: np.ndarray) -> float:
     return float(np.mean(ious)) if ious else float("nan")
 
 
+def mask_error_breakdown(pred: np.ndarray, gt: np.ndarray, *, missed_cover: float = 0.1) -> dict[str, float]:
+    """Where a predicted mask's errors lie: the mIoU it would reach with one kind of error removed.
+
+    * ``miou_without_false_blobs``: every predicted blob (4-connected component) that touches no
+      true pixel is erased: what telling glass from glass-shaped things would be worth.
+    * ``miou_with_missed_objects``: every true object (component of ``gt``) of which the prediction
+      covers less than ``missed_cover`` is added: what finding every object would be worth.
+
+    What both leave below 1 lies at found objects: their outline, blobs joined to them, parts missed.
+    """
+    from scipy import ndimage
+
+    pred, gt = _bool_masks(pred, gt)
+    blobs, count = ndimage.label(pred)
+    touches_glass = np.zeros(count + 1, dtype=bool)
+    touches_glass[np.unique(blobs[gt])] = True
+    without_false_blobs = pred & touches_glass[blobs]
+    objects, count = ndimage.label(gt)
+    covered = ndimage.mean(pred, objects, index=np.arange(1, count + 1)) if count else np.zeros(0)
+    missed = np.concatenate([[False], np.asarray(covered) < missed_cover])
+    return {
+        "miou_without_false_blobs": miou(without_false_blobs, gt),
+        "miou_with_missed_objects": miou(pred | missed[objects], gt),
+    }
+
+
 def reconstruction_metrics(
     pred_points: np.ndarray,
     gt_points: np.ndarray,

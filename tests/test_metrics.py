@@ -115,6 +115,27 @@ def test_mask_precision_and_recall_by_hand():
         metrics.mask_precision_recall(pred, gt[:4])
 
 
+def test_mask_error_breakdown_by_hand():
+    """One glass object found with a blob joined to it, a false blob apart, a second object missed."""
+    gt = np.zeros((10, 10), bool)
+    gt[1:4, 1:4] = True  # found
+    gt[7:9, 7:9] = True  # missed
+    pred = np.zeros_like(gt)
+    pred[1:4, 1:5] = True  # the found object plus a joined column: an outline error, kept by both
+    pred[6:8, 1:3] = True  # touches no glass
+    breakdown = metrics.mask_error_breakdown(pred, gt)
+    joined = pred.copy()
+    joined[6:8, 1:3] = False
+    assert breakdown["miou_without_false_blobs"] == pytest.approx(metrics.miou(joined, gt))
+    assert breakdown["miou_with_missed_objects"] == pytest.approx(metrics.miou(pred | (gt & (np.arange(10) >= 7)), gt))
+    assert metrics.miou(pred, gt) < breakdown["miou_without_false_blobs"] < 1
+    # a perfect mask has nothing to remove or add; no glass and no prediction is a perfect background
+    assert metrics.mask_error_breakdown(gt, gt) == {"miou_without_false_blobs": 1.0, "miou_with_missed_objects": 1.0}
+    empty = np.zeros_like(gt)
+    assert metrics.mask_error_breakdown(empty, empty)["miou_with_missed_objects"] == 1.0
+    assert metrics.mask_error_breakdown(pred, empty)["miou_without_false_blobs"] == 1.0  # every blob is false
+
+
 # --- reconstruction ---------------------------------------------------------------------------
 
 
