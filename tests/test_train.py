@@ -121,10 +121,20 @@ def test_mono_export_rebuilds_the_trained_input_width(frames, tmp_path):
     assert json.loads((tmp_path / "mono-lite" / "config.json").read_text())["config"]["input_width"] == SIZE[1]
 
 
+def _fine_tune_shipped_transdino_args(size, config=None):
+    """`ghost train transdino`'s parsed arguments for `--backbone W --init W` with W the shipped weights."""
+    import argparse
+
+    from ghost.checkpoint import DEFAULT_WEIGHTS_DIR
+
+    return argparse.Namespace(stage="transdino", backbone=DEFAULT_WEIGHTS_DIR, init=DEFAULT_WEIGHTS_DIR,
+                              transdecomp_run=None, dafnet_run=None, inputs="gt", val_limit=None, size="lite",
+                              config=config, min_crop=0.5, bce_weight=1.0, resolution=size)
+
+
 def test_transdino_fine_tunes_from_the_shipped_weights_directory():
     """`ghost train transdino --backbone assets/weights/ghost-lite --init assets/weights/ghost-lite`
     starts from the shipped network, with its (wider than preset) architecture and frozen backbone."""
-    import argparse
     import dataclasses
     import json
 
@@ -133,10 +143,7 @@ def test_transdino_fine_tunes_from_the_shipped_weights_directory():
 
     size = (192, 256)
     val = encode_samples(open_dataset(SHARED_DATA / "synth-v1" / "val")[:4], size)
-    args = argparse.Namespace(stage="transdino", backbone=DEFAULT_WEIGHTS_DIR, init=DEFAULT_WEIGHTS_DIR,
-                              transdecomp_run=None, dafnet_run=None, inputs="gt", val_limit=None, size="lite",
-                              config=None, min_crop=0.5, bce_weight=1.0, resolution=size)
-    task = make_task(args, val, val)
+    task = make_task(_fine_tune_shipped_transdino_args(size), val, val)
     backbone, networks, _ = load_stages(DEFAULT_WEIGHTS_DIR)
 
     assert task.frozen_backbone and list(task.trainable) == ["transdino"]
@@ -156,17 +163,12 @@ def test_transdino_grows_an_image_guided_refinement_from_the_shipped_weights():
     """`--init assets/weights/ghost-lite --config image_skip_channels=8` fine-tunes the shipped
     TransDINO with the refinement block added: every shipped tensor is loaded, the new block starts
     as the identity, so the grown network predicts what the shipped one predicts, and it trains."""
-    import argparse
-
     from ghost.checkpoint import DEFAULT_WEIGHTS_DIR, load_stages
     from ghost.train.stages import make_task
 
     size = (192, 256)
     val = encode_samples(open_dataset(SHARED_DATA / "synth-v1" / "val")[:2], size)
-    args = argparse.Namespace(stage="transdino", backbone=DEFAULT_WEIGHTS_DIR, init=DEFAULT_WEIGHTS_DIR,
-                              transdecomp_run=None, dafnet_run=None, inputs="gt", val_limit=None, size="lite",
-                              config=[("image_skip_channels", 8)], min_crop=0.5, bce_weight=1.0, resolution=size)
-    task = make_task(args, val, val)
+    task = make_task(_fine_tune_shipped_transdino_args(size, config=[("image_skip_channels", 8)]), val, val)
     backbone, networks, _ = load_stages(DEFAULT_WEIGHTS_DIR)
     shipped = networks["transdino"].eval()
 

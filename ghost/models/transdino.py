@@ -62,6 +62,8 @@ class TransDINOConfig:
             synth-v1/val the pixels within 2 px of the true outline cost GHOST-lite v3.3 3.7 points of
             mIoU (an oracle that corrects only them lifts 0.868 to 0.905), far more than the stride-2
             output alone explains (the true masks taken to 3/4 resolution and back keep 0.99).
+            Fine-tuned on the shipped network it gained nothing against a control (model card), so
+            GHOST-lite leaves it at 0.
     """
 
     dino_dim: int = 384
