@@ -91,7 +91,8 @@ def load_module(
     except (SafetensorError, OSError) as error:
         raise CheckpointError(f"{path} is not a readable safetensors file: {error}") from error
     own = module.state_dict()
-    missing = sorted(k for k in set(own) - set(tensors) if not k.startswith(tuple(f"{name}." for name in grown)))
+    grown_prefixes = tuple(f"{name}." for name in grown)
+    missing = sorted(k for k in set(own) - set(tensors) if not k.startswith(grown_prefixes))
     unexpected = sorted(set(tensors) - set(own))
     if missing or unexpected:
         raise CheckpointError(

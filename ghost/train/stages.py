@@ -77,6 +77,10 @@ class BackboneSpec:
     dim: int
     widths: tuple[int, ...]
 
+    @classmethod
+    def of(cls, backbone: LiteBackbone) -> BackboneSpec:
+        return cls(backbone.dim, tuple(backbone.widths))
+
 
 # ---------------------------------------------------------------------------------------------
 # Tasks
@@ -143,7 +147,7 @@ class StageTask:
         for name, module in self.trainable.items():
             save_run_stage(out, name, module, {**provenance, "parameters": sum(p.numel() for p in module.parameters())},
                            getattr(module, "config", None) if name != "backbone" else
-                           BackboneSpec(module.dim, tuple(module.widths)))
+                           BackboneSpec.of(module))
 
 
 class TransDINOTask(StageTask):
@@ -187,7 +191,7 @@ class TransDINOTask(StageTask):
         super().export(out, provenance)
         if self.frozen_backbone:
             save_run_stage(out, "backbone", self.backbone, {**provenance, "note": "frozen, from the first TransDINO phase"},
-                           BackboneSpec(self.backbone.dim, tuple(self.backbone.widths)))
+                           BackboneSpec.of(self.backbone))
 
     def validate(self) -> dict[str, float]:
         ious, fg = [], []
@@ -407,7 +411,7 @@ def average_runs(runs: list[Path], stage: str, out: Path) -> Path:
                   "wall_time_s": round(sum(info["provenance"].get("wall_time_s", 0.0) for _, info in loaded), 1)}
     save_run_stage(out, stage, network, provenance, network.config)
     if stage == "transdino":
-        save_run_stage(out, "backbone", backbone, backbone_info["provenance"], BackboneSpec(backbone.dim, tuple(backbone.widths)))
+        save_run_stage(out, "backbone", backbone, backbone_info["provenance"], BackboneSpec.of(backbone))
     return out
 
 
