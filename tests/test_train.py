@@ -121,7 +121,7 @@ def test_mono_export_rebuilds_the_trained_input_width(frames, tmp_path):
     assert json.loads((tmp_path / "mono-lite" / "config.json").read_text())["config"]["input_width"] == SIZE[1]
 
 
-def _fine_tune_shipped_transdino_args(size, config=None):
+def _fine_tune_shipped_transdino_args(size, config=None, background_negatives=0.0):
     """`ghost train transdino`'s parsed arguments for `--backbone W --init W` with W the shipped weights."""
     import argparse
 
@@ -129,7 +129,8 @@ def _fine_tune_shipped_transdino_args(size, config=None):
 
     return argparse.Namespace(stage="transdino", backbone=DEFAULT_WEIGHTS_DIR, init=DEFAULT_WEIGHTS_DIR,
                               transdecomp_run=None, dafnet_run=None, inputs="gt", val_limit=None, size="lite",
-                              config=config, min_crop=0.5, bce_weight=1.0, resolution=size)
+                              config=config, min_crop=0.5, bce_weight=1.0, resolution=size,
+                              background_negatives=background_negatives)
 
 
 def test_transdino_fine_tunes_from_the_shipped_weights_directory():
@@ -181,6 +182,33 @@ def test_transdino_grows_an_image_guided_refinement_from_the_shipped_weights():
     loss, _ = task.loss(torch.arange(2), torch.Generator().manual_seed(0))
     loss.backward()
     assert task.net.refine.residual[-1].weight.grad.abs().sum() > 0  # the zero-initialised scale learns
+
+
+def test_background_negatives_show_some_frames_as_their_empty_background(frames):
+    """`--background-negatives 0.5`: about half the frames of a batch become their glass-free
+    background, cropped and coloured exactly like the frame, with an empty mask; the rest are untouched."""
+    from ghost.train.stages import StageTask, TransDINOTask
+
+    task = TransDINOTask(frames, frames, SIZE, upstream={}, min_crop=0.8, background_negatives=0.5)
+    indices = torch.tensor([0, 1, 2, 3] * 4)
+    plain = StageTask.batch(task, indices, torch.Generator().manual_seed(3))  # the same crops and colours
+    shown = task.batch(indices, torch.Generator().manual_seed(3))
+
+    empty = shown["mask"].flatten(1).amax(1) == 0
+    assert plain["mask"].flatten(1).amax(1).min() > 0  # every frame of the four has glass
+    assert 0 < int(empty.sum()) < len(indices)
+    torch.testing.assert_close(shown["rgb"][empty], plain["background"][empty], rtol=0, atol=0)
+    torch.testing.assert_close(shown["rgb"][~empty], plain["rgb"][~empty], rtol=0, atol=0)
+    torch.testing.assert_close(shown["mask"][~empty], plain["mask"][~empty], rtol=0, atol=0)
+    assert not torch.equal(plain["background"][empty], plain["rgb"][empty])  # the glass is gone, not the frame shown twice
+
+
+def test_background_negatives_need_backgrounds(frames):
+    from ghost.train.stages import TransDINOTask
+
+    without = {k: v for k, v in frames.items() if k != "background"}
+    with pytest.raises(SystemExit, match="background-imgs"):
+        TransDINOTask(without, frames, SIZE, upstream={}, background_negatives=0.25)
 
 
 def test_assembling_the_shipped_weights_directory_reproduces_it(tmp_path):

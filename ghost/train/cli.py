@@ -83,6 +83,9 @@ def add_train_arguments(subparsers: argparse._SubParsersAction) -> None:
         if stage == "transdino":
             p.add_argument("--bce-weight", type=float, default=0.0,
                            help="weight of an extra binary cross-entropy term (0 = the paper's Dice + IoU)")
+            p.add_argument("--background-negatives", type=float, default=0.0, metavar="FRACTION",
+                           help="show this fraction of the frames as their glass-free background with an empty mask "
+                                "(0 = the paper's recipe)")
         if stage == "geosemtransnet":
             p.add_argument("--opaque-weight", type=float, default=0.0,
                            help="weight of the extra L1 term towards opaque-rgb-imgs (0 = the paper's objective; "
@@ -165,7 +168,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         "bf16": args.bf16,
     }
     # The options that make this run differ from the paper's recipe, so the weights say how they were made.
-    for option in ("inputs", "bce_weight", "opaque_weight", "object_weight", "min_crop"):
+    for option in ("inputs", "bce_weight", "background_negatives", "opaque_weight", "object_weight", "min_crop"):
         if hasattr(args, option):
             provenance[option] = getattr(args, option)
     if getattr(args, "config", None):

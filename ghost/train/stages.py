@@ -157,12 +157,22 @@ class TransDINOTask(StageTask):
 
     ``bce_weight`` > 0 adds a pixel-wise binary cross-entropy term (not in the paper): from scratch,
     without DINOv3's features, Dice + IoU alone converge slowly.
+
+    ``background_negatives`` > 0 (not in the paper) shows that fraction of each batch's frames as
+    their glass-free background (``background-imgs``, cropped and coloured like the frame) with an
+    empty mask: the same table, wall and photos with nothing to find, so that the network learns
+    that a glass-like texture on the table is not glass (most of its false blobs on val).
     """
 
     stage = "transdino"
 
-    def __init__(self, *args, bce_weight: float = 0.0, **kwargs) -> None:
+    def __init__(self, *args, bce_weight: float = 0.0, background_negatives: float = 0.0, **kwargs) -> None:
         super().__init__(*args, **kwargs)
+        if not 0.0 <= background_negatives < 1.0:
+            raise SystemExit(f"--background-negatives must lie in [0, 1), not {background_negatives}")
+        if background_negatives > 0 and "background" not in self.train_data:
+            raise SystemExit("--background-negatives needs background-imgs in every --data folder")
+        self.background_negatives = background_negatives
         self.frozen_backbone = "backbone" in self.upstream
         if self.frozen_backbone:
             self.backbone = self.upstream["backbone"]
@@ -177,6 +187,14 @@ class TransDINOTask(StageTask):
             with torch.no_grad():
                 return self.backbone(rgb)
         return self.backbone(rgb)
+
+    def batch(self, indices: torch.Tensor, generator: torch.Generator) -> dict[str, torch.Tensor]:
+        b = super().batch(indices, generator)
+        if self.background_negatives > 0:
+            shown_empty = (torch.rand(len(indices), generator=generator) < self.background_negatives)[:, None, None, None]
+            b["rgb"] = torch.where(shown_empty, b["background"], b["rgb"])
+            b["mask"] = b["mask"] * ~shown_empty
+        return b
 
     def loss(self, indices, generator):
         b = self.batch(indices, generator)
@@ -371,6 +389,7 @@ def make_task(args, train_cache, val_cache) -> StageTask:
         kwargs["opaque_weight"] = args.opaque_weight
     if args.stage == "transdino":
         kwargs["bce_weight"] = args.bce_weight
+        kwargs["background_negatives"] = args.background_negatives
     task = TASKS[args.stage](train_cache, val_cache, args.resolution, **kwargs)
     if args.init is not None:
         grown = tuple(block for field, block in GROWN_BLOCKS.get(args.stage, {}).items()
