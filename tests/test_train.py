@@ -130,7 +130,7 @@ def _fine_tune_shipped_transdino_args(size, config=None, background_negatives=0.
     return argparse.Namespace(stage="transdino", backbone=DEFAULT_WEIGHTS_DIR, init=DEFAULT_WEIGHTS_DIR,
                               transdecomp_run=None, dafnet_run=None, inputs="gt", val_limit=None, size="lite",
                               config=config, min_crop=0.5, bce_weight=1.0, resolution=size,
-                              background_negatives=background_negatives)
+                              background_negatives=background_negatives, blur_sigma=0.0)
 
 
 def test_transdino_fine_tunes_from_the_shipped_weights_directory():
@@ -201,6 +201,19 @@ def test_background_negatives_show_some_frames_as_their_empty_background(frames)
     torch.testing.assert_close(shown["rgb"][~empty], plain["rgb"][~empty], rtol=0, atol=0)
     torch.testing.assert_close(shown["mask"][~empty], plain["mask"][~empty], rtol=0, atol=0)
     assert not torch.equal(plain["background"][empty], plain["rgb"][empty])  # the glass is gone, not the frame shown twice
+
+
+def test_blur_sigma_blurs_the_image_and_not_the_mask(frames):
+    """`--blur-sigma 2`: each frame TransDINO sees is blurred by its own sigma; the mask stays sharp."""
+    from ghost.train.stages import TransDINOTask
+
+    plain = TransDINOTask(frames, frames, SIZE, upstream={}, min_crop=0.8).batch(torch.arange(4), torch.Generator().manual_seed(5))
+    blurred = TransDINOTask(frames, frames, SIZE, upstream={}, min_crop=0.8, blur_sigma=2.0).batch(
+        torch.arange(4), torch.Generator().manual_seed(5))
+    assert torch.equal(blurred["mask"], plain["mask"])
+    assert not torch.equal(blurred["rgb"], plain["rgb"])
+    edges = lambda rgb: (rgb[..., 1:] - rgb[..., :-1]).abs().mean()
+    assert edges(blurred["rgb"]) < edges(plain["rgb"])
 
 
 def test_background_negatives_need_backgrounds(frames):

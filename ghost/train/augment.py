@@ -85,3 +85,31 @@ def augment_batch(
                     item[k] = (((item[k] - 0.5) * contrast + 0.5) * gain).clamp(0, 1)
         items.append(item)
     return {k: torch.cat([it[k] for it in items]) for k in batch}
+
+
+def gaussian_blur(images: torch.Tensor, sigma: float) -> torch.Tensor:
+    """(B, C, H, W) images blurred by a Gaussian of ``sigma`` pixels (separable, reflected borders)."""
+    if sigma <= 0:
+        return images
+    radius = max(1, int(3 * sigma + 0.5))
+    taps = torch.arange(-radius, radius + 1, dtype=images.dtype)
+    kernel = torch.exp(-0.5 * (taps / sigma) ** 2)
+    kernel = kernel / kernel.sum()
+    c = images.shape[1]
+    x = F.pad(images, (radius, radius, radius, radius), mode="reflect")
+    x = F.conv2d(x, kernel.view(1, 1, 1, -1).expand(c, 1, 1, -1), groups=c)
+    return F.conv2d(x, kernel.view(1, 1, -1, 1).expand(c, 1, -1, 1), groups=c)
+
+
+def random_blur(images: torch.Tensor, generator: torch.Generator, max_sigma: float) -> torch.Tensor:
+    """Each image blurred by its own sigma, drawn uniformly from [0, ``max_sigma``] pixels.
+
+    Why: path-traced glass is noisier than the diffuse table at synth-v1's 40 samples per pixel, and
+    a network trained on such renders learns to read that noise as glass (the shipped TransDINO finds
+    71 % of the glass pixels on val, instead of 93 %, once the input is blurred by 0.7 px). A real
+    photo has no such noise. Blurring some training frames takes the cue away.
+    """
+    if max_sigma <= 0:
+        return images
+    sigmas = (torch.rand(images.shape[0], generator=generator) * max_sigma).tolist()
+    return torch.cat([gaussian_blur(image[None], sigma) for image, sigma in zip(images, sigmas)])

@@ -86,6 +86,9 @@ def add_train_arguments(subparsers: argparse._SubParsersAction) -> None:
             p.add_argument("--background-negatives", type=float, default=0.0, metavar="FRACTION",
                            help="show this fraction of the frames as their glass-free background with an empty mask "
                                 "(0 = the paper's recipe)")
+            p.add_argument("--blur-sigma", type=float, default=0.0, metavar="PIXELS",
+                           help="blur each training frame by a Gaussian of sigma drawn from [0, PIXELS], so that the "
+                                "renders' Monte Carlo noise is no cue for glass (0 = no blur)")
         if stage == "geosemtransnet":
             p.add_argument("--opaque-weight", type=float, default=0.0,
                            help="weight of the extra L1 term towards opaque-rgb-imgs (0 = the paper's objective; "
@@ -168,7 +171,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         "bf16": args.bf16,
     }
     # The options that make this run differ from the paper's recipe, so the weights say how they were made.
-    for option in ("inputs", "bce_weight", "background_negatives", "opaque_weight", "object_weight", "min_crop"):
+    for option in ("inputs", "bce_weight", "background_negatives", "blur_sigma", "opaque_weight", "object_weight", "min_crop"):
         if hasattr(args, option):
             provenance[option] = getattr(args, option)
     if getattr(args, "config", None):

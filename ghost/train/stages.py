@@ -31,7 +31,7 @@ from ghost.checkpoint import (INIT_ONLY_FIELDS, LITE_BACKBONE_DIM, MANIFEST, loa
 from ghost.models.registry import NETWORKS, build_network, preset_config
 from ghost.models.transdecomp import reconstruct
 from ghost.pipeline import MASK_THRESHOLD  # validation cuts at the pipeline's default, whatever a manifest ships
-from ghost.train.augment import augment_batch, resize_batch
+from ghost.train.augment import augment_batch, random_blur, resize_batch
 from ghost.train.cache import decode
 
 FIELDS = ("rgb", "mask", "normals", "background", "opaque_rgb", "K")
@@ -162,17 +162,23 @@ class TransDINOTask(StageTask):
     their glass-free background (``background-imgs``, cropped and coloured like the frame) with an
     empty mask: the same table, wall and photos with nothing to find, so that the network learns
     that a glass-like texture on the table is not glass (most of its false blobs on val).
+
+    ``blur_sigma`` > 0 (not in the paper) blurs every training frame by a Gaussian of sigma drawn
+    uniformly from [0, ``blur_sigma``] pixels, so that the renders' Monte Carlo noise, stronger on
+    glass than elsewhere, stops being a cue (:func:`ghost.train.augment.random_blur`).
     """
 
     stage = "transdino"
 
-    def __init__(self, *args, bce_weight: float = 0.0, background_negatives: float = 0.0, **kwargs) -> None:
+    def __init__(self, *args, bce_weight: float = 0.0, background_negatives: float = 0.0, blur_sigma: float = 0.0,
+                 **kwargs) -> None:
         super().__init__(*args, **kwargs)
         if not 0.0 <= background_negatives < 1.0:
             raise SystemExit(f"--background-negatives must lie in [0, 1), not {background_negatives}")
         if background_negatives > 0 and "background" not in self.train_data:
             raise SystemExit("--background-negatives needs background-imgs in every --data folder")
         self.background_negatives = background_negatives
+        self.blur_sigma = blur_sigma
         self.frozen_backbone = "backbone" in self.upstream
         if self.frozen_backbone:
             self.backbone = self.upstream["backbone"]
@@ -194,6 +200,7 @@ class TransDINOTask(StageTask):
             shown_empty = (torch.rand(len(indices), generator=generator) < self.background_negatives)[:, None, None, None]
             b["rgb"] = torch.where(shown_empty, b["background"], b["rgb"])
             b["mask"] = b["mask"] * ~shown_empty
+        b["rgb"] = random_blur(b["rgb"], generator, self.blur_sigma)
         return b
 
     def loss(self, indices, generator):
@@ -390,6 +397,7 @@ def make_task(args, train_cache, val_cache) -> StageTask:
     if args.stage == "transdino":
         kwargs["bce_weight"] = args.bce_weight
         kwargs["background_negatives"] = args.background_negatives
+        kwargs["blur_sigma"] = args.blur_sigma
     task = TASKS[args.stage](train_cache, val_cache, args.resolution, **kwargs)
     if args.init is not None:
         grown = tuple(block for field, block in GROWN_BLOCKS.get(args.stage, {}).items()
