@@ -81,6 +81,7 @@ def evaluate(
     normal_baseline: int | None = None,
     gt_normals: str = "stored",
     gt_mask: bool = False,
+    input_blur: float = 0.0,
     progress: bool = True,
 ) -> dict[str, dict[str, float]]:
     """Score ``depth_model`` on each frame's raw and GHOST images; write the files; return the summary.
@@ -99,6 +100,9 @@ def evaluate(
             inside the glass, 5 degrees outside); ``"depth"`` removes that floor.
         gt_mask: give the pipeline each frame's ground-truth mask (TransDINO replaced by the truth),
             to see how much of the result the segmentation costs.
+        input_blur: blur every photo by a Gaussian of this many pixels before anything sees it (raw
+            and GHOST rows alike; the opaque row is left sharp): how much of the result rests on the
+            fine grain of the frames, such as a render's Monte Carlo noise, that a real photo lacks.
         progress: show a progress bar on stderr.
     """
     if align not in ALIGNMENTS:
@@ -125,7 +129,7 @@ def evaluate(
             name = sample.name
             scored, stage_scores = evaluate_frame(
                 sample, depth_model, pipeline, ablate=ablate, align=align,
-                normal_baseline=normal_baseline, gt_normals=gt_normals, gt_mask=gt_mask,
+                normal_baseline=normal_baseline, gt_normals=gt_normals, gt_mask=gt_mask, input_blur=input_blur,
             )  # fmt: skip
         except Exception as error:  # one bad frame must not end a long evaluation
             failures.append((name, f"{type(error).__name__}: {error}"))
@@ -150,6 +154,8 @@ def evaluate(
     ]
     if gt_mask:
         notes.append("GHOST was given each frame's ground-truth mask (TransDINO replaced by the truth).")
+    if input_blur > 0:
+        notes.append(f"Every input photo was blurred by a Gaussian of sigma {input_blur:g} px first.")
     notes += [f"Skipped {name}: {reason}" for name, reason in failures]
     if pipeline is not None and not getattr(pipeline, "trained", True):
         notes.append("The GHOST weights are untrained (random): the GHOST rows are meaningless.")
@@ -176,11 +182,16 @@ def evaluate_frame(
     normal_baseline: int | None = None,
     gt_normals: str = "stored",
     gt_mask: bool = False,
+    input_blur: float = 0.0,
 ) -> tuple[dict[str, tuple[dict[str, float], float, float]], dict[str, dict[str, float]]]:
     """One frame: {row: (metrics, scale, shift)} and {stage: metrics} (see ``evaluate``)."""
     missing = [f for f in ("rgb", "depth", "mask", "K") if getattr(sample, f) is None]
     if missing:
         raise ValueError(f"frame {sample.name!r} has no {', '.join(missing)}: ghost eval needs ground truth")
+    if input_blur > 0:
+        from scipy import ndimage
+
+        sample = sample.replace(rgb=ndimage.gaussian_filter(sample.rgb, (input_blur, input_blur, 0), mode="reflect"))
     h, w = sample.size
     baseline = normal_baseline or max(1, round(min(h, w) / 128))
     if gt_normals == "depth":
@@ -328,6 +339,8 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
                         help="reference normals: the dataset's (stored) or derived from its depth (depth)")  # fmt: skip
     parser.add_argument("--gt-mask", action="store_true",
                         help="give GHOST each frame's ground-truth mask (TransDINO replaced by the truth)")  # fmt: skip
+    parser.add_argument("--blur", type=float, default=0.0, metavar="PIXELS",
+                        help="blur every input photo by a Gaussian of this sigma first (robustness to a render's noise)")
     parser.add_argument("--limit", type=int, help="score only the first N frames")
     parser.add_argument("--out", type=Path, required=True, help="output folder for summary.* and frames.csv")
 
@@ -351,6 +364,7 @@ def run_eval_command(args: argparse.Namespace) -> int:
             args.data, depth_model, pipeline, args.out,
             ablate=args.ablate, limit=args.limit, align=getattr(args, "align", "scale_shift"),
             gt_normals=getattr(args, "gt_normals", "stored"), gt_mask=getattr(args, "gt_mask", False),
+            input_blur=getattr(args, "blur", 0.0),
         )  # fmt: skip
     except (FileNotFoundError, ValueError) as error:
         print(f"ghost eval: {error}", file=sys.stderr)

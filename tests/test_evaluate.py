@@ -177,3 +177,23 @@ def test_ground_truth_mask_replaces_transdino(synth_val_dir, frames, tmp_path):
     assert stages["transdino"]["miou"] == 1.0
     assert "ground-truth mask" in (tmp_path / "eval" / "summary.md").read_text()
 
+
+
+def test_blurred_inputs_reach_the_pipeline(synth_val_dir, frames, tmp_path):
+    """--blur 1.5: the embedded GHOST-lite sees every photo blurred, so its masks change, and the
+    table says so; the opaque row (not a photo GHOST sees) is scored unchanged."""
+    write_maps(tmp_path / "depth", frames[:2])
+    parser = argparse.ArgumentParser()
+    add_eval_arguments(parser)
+    outputs = {}
+    for blur in ("0", "1.5"):
+        args = parser.parse_args(["--data", str(synth_val_dir), "--depth", f"file:{tmp_path / 'depth'}", "--limit", "2",
+                                  "--blur", blur, "--out", str(tmp_path / f"eval-{blur}")])  # fmt: skip
+        assert run_eval_command(args) == 0
+        outputs[blur] = tmp_path / f"eval-{blur}"
+    sharp, blurred = (json.loads((outputs[b] / "stages.json").read_text())["transdino"] for b in ("0", "1.5"))
+    assert sharp["miou"] != blurred["miou"]
+    assert "blurred by a Gaussian of sigma 1.5 px" in (outputs["1.5"] / "summary.md").read_text()
+    assert "Gaussian of sigma" not in (outputs["0"] / "summary.md").read_text()
+    opaque = [json.loads((outputs[b] / "summary.json").read_text())["opaque"] for b in ("0", "1.5")]
+    assert opaque[0] == opaque[1]
