@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 
 import pytest
-
 import torch
 
 from ghost.train.augment import gaussian_blur, random_blur
@@ -36,4 +35,3 @@ def test_random_blur_draws_one_sigma_per_image():
     for image, out, sigma in zip(images, blurred, sigmas):
         torch.testing.assert_close(out, gaussian_blur(image[None], sigma)[0])
     assert len({round(float(out.std()), 4) for out in blurred}) == 6  # six different strengths
-

@@ -178,7 +178,6 @@ def test_ground_truth_mask_replaces_transdino(synth_val_dir, frames, tmp_path):
     assert "ground-truth mask" in (tmp_path / "eval" / "summary.md").read_text()
 
 
-
 def test_blurred_inputs_reach_the_pipeline(synth_val_dir, frames, tmp_path):
     """--blur 1.5: the embedded GHOST-lite sees every photo blurred, so its masks change, and the
     table says so; the opaque row (not a photo GHOST sees) is scored unchanged."""

@@ -121,7 +121,7 @@ def test_mono_export_rebuilds_the_trained_input_width(frames, tmp_path):
     assert json.loads((tmp_path / "mono-lite" / "config.json").read_text())["config"]["input_width"] == SIZE[1]
 
 
-def _fine_tune_shipped_transdino_args(size, config=None, background_negatives=0.0):
+def _fine_tune_shipped_transdino_args(size, config=None):
     """`ghost train transdino`'s parsed arguments for `--backbone W --init W` with W the shipped weights."""
     import argparse
 
@@ -130,7 +130,7 @@ def _fine_tune_shipped_transdino_args(size, config=None, background_negatives=0.
     return argparse.Namespace(stage="transdino", backbone=DEFAULT_WEIGHTS_DIR, init=DEFAULT_WEIGHTS_DIR,
                               transdecomp_run=None, dafnet_run=None, inputs="gt", val_limit=None, size="lite",
                               config=config, min_crop=0.5, bce_weight=1.0, resolution=size,
-                              background_negatives=background_negatives, blur_sigma=0.0)
+                              background_negatives=0.0, blur_sigma=0.0)
 
 
 def test_transdino_fine_tunes_from_the_shipped_weights_directory():
