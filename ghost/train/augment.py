@@ -107,7 +107,7 @@ def random_blur(images: torch.Tensor, generator: torch.Generator, max_sigma: flo
     Why: path-traced glass is noisier than the diffuse table at synth-v1's 40 samples per pixel, and
     a network trained on such renders learns to read that noise as glass (the shipped TransDINO finds
     71 % of the glass pixels of 60 val frames, instead of 93 %, once they are blurred by 0.7 px). A real
-    photo has no such noise. Blurring some training frames takes the cue away.
+    photo has no such noise. Blurring each training frame by a random amount takes the cue away.
     """
     if max_sigma <= 0:
         return images

@@ -49,21 +49,29 @@ def save_run_stage(out: Path, name: str, module: nn.Module, provenance: dict, co
     (out / f"{name}.json").write_text(json.dumps(info, indent=2) + "\n")
 
 
-def load_run_stage(run: Path, name: str) -> tuple[nn.Module, dict]:
-    """One frozen stage of a run folder, or of a GHOST weights directory such as the shipped
-    ``assets/weights/ghost-lite`` (so that its stages can be fine-tuned or trained upon)."""
-    if (run / MANIFEST).is_file():  # only the one stage asked for is read
+def read_run_stage_info(run: Path, name: str) -> dict:
+    """``{"provenance", "config"}`` of one stage of a run folder or a GHOST weights directory,
+    without reading its weights."""
+    if (run / MANIFEST).is_file():
         manifest = read_manifest(run)
         if name == "backbone":
-            module, config, provenance = load_backbone(run, manifest), manifest["backbone"], manifest["provenance"]
-        else:
-            module, config = load_network(run, manifest, name), manifest["stages"][name]["config"]
-            provenance = manifest["provenance"].get("stages", {}).get(name, manifest["provenance"])
-        return module.requires_grad_(False), {"provenance": provenance, "config": config}
+            return {"provenance": manifest["provenance"], "config": manifest["backbone"]}
+        provenance = manifest["provenance"].get("stages", {}).get(name, manifest["provenance"])
+        return {"provenance": provenance, "config": manifest["stages"][name]["config"]}
     info_path = run / f"{name}.json"
     if not info_path.is_file():
         raise FileNotFoundError(f"{run} has no trained {name} ({info_path} is missing); train it first")
-    info = json.loads(info_path.read_text())
+    return json.loads(info_path.read_text())
+
+
+def load_run_stage(run: Path, name: str) -> tuple[nn.Module, dict]:
+    """One frozen stage of a run folder, or of a GHOST weights directory such as the shipped
+    ``assets/weights/ghost-lite`` (so that its stages can be fine-tuned or trained upon)."""
+    info = read_run_stage_info(run, name)
+    if (run / MANIFEST).is_file():  # only the one stage asked for is read
+        manifest = read_manifest(run)
+        module = load_backbone(run, manifest) if name == "backbone" else load_network(run, manifest, name)
+        return module.requires_grad_(False), info
     if name == "backbone":
         module = LiteBackbone(dim=info["config"]["dim"], widths=tuple(info["config"]["widths"]))
     else:
@@ -387,8 +395,7 @@ def make_task(args, train_cache, val_cache) -> StageTask:
     overrides = dict(args.config or [])
     if args.init is not None:
         # Fine-tuning keeps the architecture it starts from; --config still changes a field on top.
-        _, info = load_run_stage(args.init, args.stage)
-        init_config = info["config"]
+        init_config = read_run_stage_info(args.init, args.stage)["config"]  # its weights are loaded below
         overrides = {**{k: v for k, v in init_config.items() if k not in INIT_ONLY_FIELDS}, **overrides}
     kwargs = dict(upstream=upstream, inputs=args.inputs, val_limit=args.val_limit, net_size=args.size,
                   config_overrides=overrides, min_crop=args.min_crop)
