@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -53,8 +55,31 @@ def synth_val_dir() -> Path:
 
 @pytest.fixture(scope="session")
 def shared_renderer() -> Path:
-    """The workplace's Mitsuba renderer, shared/tools/render_scenes.py (beside shared/data)."""
-    return _shared("../tools/render_scenes.py")
+    """The workplace's Mitsuba renderer, shared/tools/render_scenes.py (beside shared/data), with a
+    Dr.Jit LLVM back end that works or none at all (:func:`_make_mitsuba_llvm_safe`)."""
+    renderer = _shared("../tools/render_scenes.py")
+    _make_mitsuba_llvm_safe()
+    return renderer
+
+
+MITSUBA_LLVM = Path("/usr/lib/x86_64-linux-gnu/libLLVM-19.so")  # Debian's libllvm19 (scripts/test.sh installs it)
+_LLVM_PROBE = "import mitsuba as mi; mi.set_variant('llvm_ad_rgb'); mi.render(mi.load_dict(mi.cornell_box()), spp=1)"
+
+
+def _make_mitsuba_llvm_safe() -> None:
+    """Dr.Jit loads the first libLLVM it finds, and Debian 12's LLVM 15 (which Mesa pulls in) aborts
+    the whole process inside its JIT, past any ``except``: the renderer's fallback to the scalar back
+    end never runs. So point Dr.Jit at LLVM 19 where it is installed; otherwise try the JIT in a child
+    process and, if that dies, hide LLVM so that the renderer falls back (slower, same images).
+    Set in ``os.environ``, so the renderer's child processes inherit it."""
+    if "DRJIT_LIBLLVM_PATH" in os.environ:
+        return
+    if MITSUBA_LLVM.exists():
+        os.environ["DRJIT_LIBLLVM_PATH"] = str(MITSUBA_LLVM)
+        return
+    probe = subprocess.run([sys.executable, "-c", _LLVM_PROBE], capture_output=True, timeout=600)
+    if probe.returncode != 0:
+        os.environ["DRJIT_LIBLLVM_PATH"] = "/nonexistent/libLLVM.so"
 
 
 @pytest.fixture(scope="module")
