@@ -20,11 +20,12 @@ import json
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
 
-from ghost import losses
+from ghost import losses, metrics
 from ghost.backbones import LiteBackbone
 from ghost.checkpoint import (INIT_ONLY_FIELDS, LITE_BACKBONE_DIM, MANIFEST, load_backbone, load_module, load_network,
                               read_manifest, save_module, save_stages)
@@ -227,17 +228,15 @@ class TransDINOTask(StageTask):
                            BackboneSpec.of(self.backbone))
 
     def validate(self) -> dict[str, float]:
+        """``ghost eval``'s two mask scores, per frame at the training size: the two-class mIoU and the
+        glass class's IoU (frames without glass left out of the latter)."""
         ious, fg = [], []
         for b in self.val_batches():
             pred = torch.sigmoid(self.net(b["rgb"], self.backbone(b["rgb"])).float()) > MASK_THRESHOLD
-            gt = b["mask"] > 0.5
-            for p, g in zip(pred, gt):
-                inter, union = (p & g).sum().item(), (p | g).sum().item()
-                inter_b, union_b = (~p & ~g).sum().item(), (~p | ~g).sum().item()
-                parts = [x for x in ((inter / union) if union else None, (inter_b / union_b) if union_b else None) if x is not None]
-                ious.append(sum(parts) / len(parts))
-                fg.append(inter / union if union else 1.0)
-        return {"val_miou": sum(ious) / len(ious), "val_iou_object": sum(fg) / len(fg)}
+            for p, g in zip(pred[:, 0].numpy(), (b["mask"][:, 0] > 0.5).numpy()):
+                ious.append(metrics.miou(p, g))
+                fg.append(metrics.mask_iou(p, g))
+        return {"val_miou": float(np.mean(ious)), "val_iou_object": float(np.nanmean(fg))}
 
 
 class TransDecompTask(StageTask):
