@@ -32,6 +32,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ghost.checkpoint import default_weights_dir, load_stages
+from ghost.data.io import to_unit_float
 from ghost.inference import compile_for_inference, prepare_for_inference
 from ghost.layers import GhostLayers, Override
 
@@ -200,13 +201,14 @@ class GhostPipeline:
         ablation therefore costs only the stages downstream of the change.
 
         Args:
-            rgb: (H, W, 3) float32 in [0, 1].
+            rgb: (H, W, 3) float in [0, 1] (the networks see it clipped there), or uint8 / uint16, which are
+                brought to that scale (a photo straight from imageio or PIL).
             mask: optional (H, W) bool; replaces TransDINO's mask.
             normals: optional (H, W, 3) unit normals (OpenCV camera frame); replace DAF-Net's.
             skip: stages to drop, a subset of {"transdecomp", "dafnet"} (the paper's ablations).
             on_stage: called with a stage's name just before it runs (for progress reports).
         """
-        rgb = np.asarray(rgb, dtype=np.float32)
+        rgb = to_unit_float(rgb, "rgb")
         if rgb.ndim != 3 or rgb.shape[2] != 3:
             raise ValueError(f"rgb must be (H, W, 3), got shape {rgb.shape}")
         size = rgb.shape[:2]

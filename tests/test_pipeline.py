@@ -78,6 +78,20 @@ def test_bad_inputs_are_refused_clearly(pipeline):
         pipeline(rgb, skip=("transdino",))
     with pytest.raises(ValueError, match=r"\(H, W, 3\)"):
         pipeline(np.zeros((64, 64), np.float32))
+    with pytest.raises(ValueError, match="unsupported pixel type int64"):
+        pipeline(np.zeros((64, 64, 3), np.int64))
+
+
+@pytest.mark.parametrize("dtype, scale", [(np.uint8, 255), (np.uint16, 65535)])
+def test_an_integer_photo_is_brought_to_the_unit_scale(pipeline, dtype, scale):
+    # A photo straight from imageio or PIL is uint8: read as floats up to 255, it would be clipped
+    # to a white image and every layer would be nonsense, silently.
+    photo = np.random.default_rng(3).integers(0, scale + 1, (96, 128, 3)).astype(dtype)
+    as_int = pipeline(photo)
+    as_float = pipeline(photo.astype(np.float32) / scale)
+    np.testing.assert_allclose(as_int.rgb, photo / scale, atol=1e-6)
+    for name, array in as_int.arrays().items():
+        np.testing.assert_allclose(array, as_float.arrays()[name], atol=1e-6, err_msg=name)
 
 
 def test_real_cleargrasp_frame(pipeline, cleargrasp_real_dir):

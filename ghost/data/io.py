@@ -31,14 +31,17 @@ def _existing(path: str | Path) -> Path:
     return path
 
 
-def _to_unit_float(array: np.ndarray, path: Path) -> np.ndarray:
+def to_unit_float(array: np.ndarray, source: str | Path = "the image") -> np.ndarray:
+    """Pixels as float32 on the [0, 1] scale: 8- and 16-bit integers divided by their full scale,
+    floats kept as they are (an EXR's may exceed 1). ``source`` names the pixels in the error."""
+    array = np.asarray(array)
     if array.dtype == np.uint8:
         return array.astype(np.float32) / 255.0
     if array.dtype == np.uint16:
         return array.astype(np.float32) / 65535.0
     if np.issubdtype(array.dtype, np.floating):
         return array.astype(np.float32)
-    raise ValueError(f"unsupported pixel type {array.dtype} in {path}")
+    raise ValueError(f"unsupported pixel type {array.dtype} in {source} (expected uint8, uint16 or float)")
 
 
 def read_image(path: str | Path) -> np.ndarray:
@@ -52,7 +55,7 @@ def read_image(path: str | Path) -> np.ndarray:
         raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         if raw is None:
             raise ValueError(f"cannot decode image {path}")
-        image = _to_unit_float(raw, path)
+        image = to_unit_float(raw, path)
         if image.ndim == 3:
             image = image[..., :3][..., ::-1]  # BGR(A) -> RGB
     if image.ndim == 2:
