@@ -101,6 +101,28 @@ def test_parse_depth_options() -> None:
         parse_depth_options(["oops"])
 
 
+@pytest.mark.parametrize("module", ["moge2", "da3", "depth_pro", "metric3d", "vggt"])
+def test_an_8_bit_photo_reaches_each_model_on_the_unit_scale(module: str) -> None:
+    # A photo from imageio or PIL is uint8: read as floats up to 255, it would be clipped to white
+    # (or normalised by ImageNet statistics into nonsense), silently.
+    import importlib
+
+    preprocess = importlib.import_module(f"ghost.downstream.{module}").preprocess
+    photo = np.random.default_rng(5).integers(0, 256, (H, W, 3)).astype(np.uint8)
+    as_int, _ = preprocess(photo, K_INPUT)
+    as_float, _ = preprocess(photo.astype(np.float32) / 255, K_INPUT)
+    for key, value in as_float.items():
+        if isinstance(value, np.ndarray):
+            np.testing.assert_allclose(as_int[key], value, atol=1e-6, err_msg=key)
+
+
+def test_mono_lite_reads_an_8_bit_photo_on_the_unit_scale() -> None:
+    model = get_depth_model("mono-lite")
+    photo = np.random.default_rng(6).integers(0, 256, (H, W, 3)).astype(np.uint8)
+    np.testing.assert_allclose(model.predict(photo).depth, model.predict(photo.astype(np.float32) / 255).depth,
+                               rtol=1e-6)
+
+
 def test_listing_models_imports_no_adapter_and_no_torch() -> None:
     code = (
         "import sys, ghost.downstream as d; names = d.available_depth_models();"

@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from ghost import geometry
+from ghost.data.io import to_unit_float
 
 WEIGHTS_FLAG = "--depth-weights PATH"
 
@@ -253,7 +254,9 @@ def to_chw(rgb: np.ndarray) -> np.ndarray:
 
 
 def check_rgb(rgb: np.ndarray) -> np.ndarray:
-    rgb = np.asarray(rgb, dtype=np.float32)
+    """A depth model's input photo as float32 (H, W, 3) clipped to [0, 1]; uint8 / uint16 photos are
+    brought to that scale first (ImageNet normalisation of 0-255 values would be silent nonsense)."""
+    rgb = to_unit_float(rgb, "rgb")
     if rgb.ndim != 3 or rgb.shape[2] != 3:
         raise ValueError(f"rgb must be (H, W, 3), got shape {rgb.shape}")
     return np.clip(rgb, 0.0, 1.0)

@@ -31,6 +31,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from ghost.downstream.base import DepthPrediction
+from ghost.downstream.common import check_rgb
 
 FORMAT_VERSION = 1
 DEFAULT_WEIGHTS_DIR = Path(__file__).resolve().parent.parent.parent / "assets" / "weights" / "mono-lite"
@@ -199,11 +200,12 @@ class MonoLiteDepth:
 
     @torch.inference_mode()
     def predict(self, rgb: np.ndarray, *, K: np.ndarray | None = None, key: str | None = None) -> DepthPrediction:
+        rgb = check_rgb(rgb)
         h, w = rgb.shape[:2]
         cfg = self.model.config
         mw = cfg.input_width
         mh = max(32, int(round(h * mw / w)))
-        x = torch.from_numpy(np.ascontiguousarray(rgb, dtype=np.float32)).permute(2, 0, 1)[None]
+        x = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1)[None]
         x = F.interpolate(x, size=(mh, mw), mode="area" if mw < w else "bilinear")
         pad = (-mh) % 32
         if pad:
