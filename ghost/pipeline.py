@@ -201,8 +201,8 @@ class GhostPipeline:
         ablation therefore costs only the stages downstream of the change.
 
         Args:
-            rgb: (H, W, 3) float in [0, 1] (the networks see it clipped there), or uint8 / uint16, which are
-                brought to that scale (a photo straight from imageio or PIL).
+            rgb: (H, W, 3) float in [0, 1] (the networks see it clipped there), or uint8 / uint16
+                (a photo straight from imageio or PIL), brought to that scale.
             mask: optional (H, W) bool; replaces TransDINO's mask.
             normals: optional (H, W, 3) unit normals (OpenCV camera frame); replace DAF-Net's.
             skip: stages to drop, a subset of {"transdecomp", "dafnet"} (the paper's ablations).

@@ -40,9 +40,9 @@ class DepthModel(Protocol):
 
     ``predict`` takes an RGB image (H, W, 3), float in [0, 1] or uint8 / uint16 (``common.check_rgb``),
     and returns a DepthPrediction at (H, W). ``K`` (3, 3), when known, lets a model use the true
-    focal length; ``key`` names the frame
-    and the image variant ("<frame>/<variant>", e.g. "000000080/raw" or "000000080/ghost"): models
-    that compute depth ignore it, the ``file`` model reads its answer by it.
+    focal length; ``key`` names the frame and the image variant ("<frame>/<variant>", e.g.
+    "000000080/raw" or "000000080/ghost"): models that compute depth ignore it, the ``file`` model
+    reads its answer by it.
     """
 
     name: str
