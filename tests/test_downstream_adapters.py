@@ -11,6 +11,7 @@ those tests skip elsewhere.
 
 from __future__ import annotations
 
+import importlib
 import json
 import math
 import subprocess
@@ -105,8 +106,6 @@ def test_parse_depth_options() -> None:
 def test_an_8_bit_photo_reaches_each_model_on_the_unit_scale(module: str) -> None:
     # A photo from imageio or PIL is uint8: read as floats up to 255, it would be clipped to white
     # (or normalised by ImageNet statistics into nonsense), silently.
-    import importlib
-
     preprocess = importlib.import_module(f"ghost.downstream.{module}").preprocess
     photo = np.random.default_rng(5).integers(0, 256, (H, W, 3)).astype(np.uint8)
     as_int, _ = preprocess(photo, K_INPUT)
