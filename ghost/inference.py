@@ -33,7 +33,7 @@ _CONV_THEN_NORM = {("transformers.models.resnet.modeling_resnet", "ResNetConvLay
 
 def _foldable(conv: nn.Module, norm: nn.Module) -> bool:
     return (
-        type(conv) is nn.Conv2d
+        isinstance(conv, nn.Conv2d)
         and type(norm) is nn.BatchNorm2d
         and norm.track_running_stats
         and norm.num_features == conv.out_channels
@@ -43,8 +43,10 @@ def _foldable(conv: nn.Module, norm: nn.Module) -> bool:
 def fold_batch_norms(module: nn.Module) -> nn.Module:
     """Fold every eval-mode BatchNorm2d that directly follows a Conv2d into that conv, in place.
 
-    Only where the order is certain: adjacent entries of an ``nn.Sequential`` and transformers'
-    ResNet conv layers. The BatchNorm is replaced by ``nn.Identity``. ``module`` must be in eval mode.
+    Only where the order is certain: adjacent entries of an ``nn.Sequential``, transformers' ResNet
+    conv layers, and modules that name their pairs in a ``conv_norm_pairs`` class attribute of
+    (conv, norm) attribute names (EfficientNet-Lite's). The BatchNorm is replaced by ``nn.Identity``.
+    ``module`` must be in eval mode.
     """
     if module.training:
         raise ValueError("fold_batch_norms needs a module in eval mode (it uses the running statistics)")
@@ -59,6 +61,11 @@ def fold_batch_norms(module: nn.Module) -> nn.Module:
         ):
             child.convolution = fuse_conv_bn_eval(child.convolution, child.normalization)
             child.normalization = nn.Identity()
+        for conv_name, norm_name in getattr(child, "conv_norm_pairs", ()):
+            conv, norm = getattr(child, conv_name, None), getattr(child, norm_name, None)
+            if conv is not None and norm is not None and _foldable(conv, norm):
+                setattr(child, conv_name, fuse_conv_bn_eval(conv, norm))
+                setattr(child, norm_name, nn.Identity())
     return module
 
 
