@@ -37,7 +37,7 @@ FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
 BACKBONE_FILE = "backbone.safetensors"
 LITE_BACKBONE_DIM = 64
-INIT_ONLY_FIELDS = ("resnet_weights",)
+INIT_ONLY_FIELDS = ("resnet_weights", "rgb_encoder_weights")
 # The embedded default, trained on synth-v1 (see its model card).
 DEFAULT_WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "assets" / "weights" / "ghost-lite"
 

@@ -237,3 +237,54 @@ def test_image_guided_refinement_starts_as_the_identity(lite: TransDINO) -> None
     rgb, dino = torch.rand(2, 3, 64, 96), _dino(2, 64, 96)
     with torch.inference_mode():
         torch.testing.assert_close(refined.eval()(rgb, dino), lite(rgb, dino), atol=1e-5, rtol=0)
+
+
+@pytest.fixture(scope="module")
+def efficientnet_transdino() -> TransDINO:
+    torch.manual_seed(0)
+    config = dataclasses.replace(TransDINOConfig.preset("lite", LITE_DIM), rgb_encoder="efficientnet-lite0")
+    return TransDINO(config)
+
+
+def test_efficientnet_stream_gives_f_rgb_at_strides_4_to_32(efficientnet_transdino: TransDINO) -> None:
+    net = efficientnet_transdino.eval()
+    rgb = torch.rand(1, 3, 96, 128)
+    with torch.inference_mode():
+        f_rgb = net.encode_rgb(rgb)
+        logits = net(rgb, _dino(1, 96, 128))
+    assert [f.shape[1:] for f in f_rgb] == [(24, 24, 32), (40, 12, 16), (112, 6, 8), (320, 3, 4)]
+    assert net.config.rgb_channels == (24, 40, 112, 320)
+    assert logits.shape == (1, 1, 96, 128)
+
+
+def test_efficientnet_early_layers_stay_as_pretrained(efficientnet_transdino: TransDINO) -> None:
+    """Up to stride 8 (the default) the ImageNet filters get no gradient and keep their BN statistics."""
+    net = efficientnet_transdino.train()
+    stem_stats = net.efficientnet._bn0.running_mean.clone()
+    deep_stats = net.efficientnet._blocks[15]._bn2.running_mean.clone()
+    net(torch.rand(2, 3, 64, 64), _dino(2, 64, 64)).mean().backward()
+    encoder = net.efficientnet
+    assert encoder._conv_stem.weight.grad is None and encoder._blocks[4]._project_conv.weight.grad is None
+    assert encoder._blocks[5]._project_conv.weight.grad is not None
+    assert torch.equal(encoder._bn0.running_mean, stem_stats)
+    assert not torch.equal(encoder._blocks[15]._bn2.running_mean, deep_stats)
+    net.zero_grad()
+
+
+def test_efficientnet_weights_load_from_a_converted_file(tmp_path) -> None:
+    from safetensors.torch import save_file
+
+    from ghost.backbones import EfficientNetLite
+
+    source = EfficientNetLite("efficientnet-lite0", classifier=True)
+    path = tmp_path / "lite0.safetensors"
+    save_file(source.state_dict(), str(path), metadata={"variant": "efficientnet-lite0"})
+    config = dataclasses.replace(TransDINOConfig.preset("lite", LITE_DIM), rgb_encoder="efficientnet-lite0",
+                                 rgb_encoder_weights=str(path))
+    loaded = TransDINO(config).efficientnet
+    torch.testing.assert_close(loaded._blocks[9]._depthwise_conv.weight, source._blocks[9]._depthwise_conv.weight)
+    wrong = dataclasses.replace(config, rgb_encoder="efficientnet-lite1")
+    with pytest.raises(ValueError, match="holds efficientnet-lite0.*asks for efficientnet-lite1"):
+        TransDINO(wrong)
+    with pytest.raises(ValueError, match="Unknown TransDINO rgb_encoder"):
+        TransDINO(dataclasses.replace(config, rgb_encoder="vgg"))
