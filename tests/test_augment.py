@@ -1,4 +1,5 @@
-"""The training-time blur that takes the renders' Monte Carlo noise away as a cue for glass."""
+"""The render-to-photo augmentations that take the renders' Monte Carlo noise away as a cue for glass,
+and the 16:9 crops that show training what the pipeline does to a D435 photo."""
 
 from __future__ import annotations
 
@@ -7,7 +8,14 @@ import math
 import pytest
 import torch
 
-from ghost.train.augment import gaussian_blur, random_blur
+from ghost.train.augment import (
+    CameraModel,
+    augment_batch,
+    denoise_renders,
+    gaussian_blur,
+    random_blur,
+    simulate_camera,
+)
 
 
 def test_gaussian_blur_spreads_a_point_like_a_unit_gaussian():
@@ -35,3 +43,58 @@ def test_random_blur_draws_one_sigma_per_image():
     for image, out, sigma in zip(images, blurred, sigmas):
         torch.testing.assert_close(out, gaussian_blur(image[None], sigma)[0])
     assert len({round(float(out.std()), 4) for out in blurred}) == 6  # six different strengths
+
+
+def _grain(images: torch.Tensor) -> torch.Tensor:
+    """Per-image standard deviation of the high frequencies (image minus its 1 px blur)."""
+    return (images - gaussian_blur(images, 1.0)).flatten(1).std(dim=1)
+
+
+def test_denoising_takes_the_grain_off_a_noisy_render():
+    generator = torch.Generator().manual_seed(2)
+    ramp = torch.linspace(0.2, 0.8, 64).view(1, 1, 1, 64).expand(1, 3, 48, 64)
+    noisy = (ramp + 0.04 * torch.randn(1, 3, 48, 64, generator=generator)).clamp(0, 1)
+    colours = (noisy * 255).round().to(torch.uint8)
+    clean = denoise_renders(colours, strength=10)
+    assert clean.dtype == torch.uint8 and clean.shape == colours.shape
+    assert _grain(clean.float() / 255) < 0.3 * _grain(colours.float() / 255)
+    assert (clean.float() / 255 - ramp).abs().mean() < 0.02  # the picture itself stays
+
+
+def test_camera_model_adds_the_same_noise_on_glass_and_table():
+    """One frame, two halves of one grey: the camera's grain must not tell them apart, and must
+    bring a grain-free render up to a real photo's noise level."""
+    flat = torch.full((16, 3, 64, 64), 0.5)
+    camera = CameraModel(max_blur=0.0, jpeg_quality=(90, 90), p=1.0)
+    out = simulate_camera(flat, torch.Generator().manual_seed(0), camera)
+    left, right = _grain(out[..., :32]), _grain(out[..., 32:])
+    assert torch.allclose(left, right, rtol=0.2, atol=1e-3)
+    noise = (out - 0.5).flatten(1).std(dim=1)
+    assert 0.2 / 255 < noise.median() < 6 / 255  # a few grey levels, as a D435 shows
+    assert 0 <= out.min() and out.max() <= 1
+
+
+def test_camera_model_is_reproducible_and_can_be_switched_off():
+    images = torch.rand(3, 3, 32, 32, generator=torch.Generator().manual_seed(3))
+    camera = CameraModel()
+    first = simulate_camera(images, torch.Generator().manual_seed(5), camera)
+    assert torch.equal(first, simulate_camera(images, torch.Generator().manual_seed(5), camera))
+    assert not torch.equal(first, images)
+    off = simulate_camera(images, torch.Generator().manual_seed(5), CameraModel(p=0.0))
+    assert torch.equal(off, images)
+
+
+def test_wide_crops_squeeze_the_frame_as_the_pipeline_squeezes_a_16_9_photo():
+    """With max_aspect 16/9 a crop can be wider than 4:3; resized to 4:3, a circle becomes taller
+    than wide, and K follows the pixels: fx / fy falls from 1 to (4/3) / (16/9) = 0.75."""
+    h, w = 192, 256
+    K = torch.tensor([[[200.0, 0, 128], [0, 200.0, 96], [0, 0, 1]]])
+    batch = {"rgb": torch.rand(1, 3, h, w), "mask": torch.zeros(1, 1, h, w), "K": K}
+    fx_over_fy = []
+    for seed in range(40):
+        out = augment_batch(batch, (96, 128), torch.Generator().manual_seed(seed), min_crop=1.0, max_aspect=16 / 9,
+                            flip=False, jitter=0.0)
+        assert out["rgb"].shape == (1, 3, 96, 128)
+        fx_over_fy.append(float(out["K"][0, 0, 0] / out["K"][0, 1, 1]))
+    assert max(fx_over_fy) == pytest.approx(1.0, abs=0.05)
+    assert 0.75 - 1e-3 <= min(fx_over_fy) < 0.8

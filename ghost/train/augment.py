@@ -1,4 +1,5 @@
-"""Batch augmentation on cached tensors: random crop + resize, flip, colour jitter, K kept consistent.
+"""Batch augmentation on cached tensors: random crop + resize, flip, colour jitter, K kept consistent;
+and the render-to-photo steps (denoising the renders once, a camera model on every pixel).
 
 Works on a dict of (B, C, H, W) tensors already decoded to float. Colours are resized bilinearly,
 depth, masks and normals by nearest neighbour (no depth is invented across an edge). K follows the
@@ -7,6 +8,9 @@ pixels: a crop moves (cx, cy), the resize scales the focal lengths, a flip negat
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
+import numpy as np
 import torch
 from torch.nn import functional as F
 
@@ -41,20 +45,28 @@ def augment_batch(
     min_crop: float = 1.0,
     flip: bool = True,
     jitter: float = 0.15,
+    max_aspect: float | None = None,
 ) -> dict[str, torch.Tensor]:
     """Each item cropped to a random window (side in [min_crop, 1] of the image, same aspect as
     ``size``), resized to ``size``, flipped with probability 1/2 and colour-jittered alike across
-    the colour fields (so I = alpha F + (1 - alpha) B still holds between rgb and background)."""
+    the colour fields (so I = alpha F + (1 - alpha) B still holds between rgb and background).
+
+    ``max_aspect`` (width / height, e.g. 16 / 9) draws each crop's aspect uniformly between
+    ``size``'s and it, so the resize squeezes the crop horizontally: what a 1280x720 photo goes
+    through when the pipeline resizes it to its 4:3 model size."""
     n = next(v for k, v in batch.items() if k != "K").shape[0]
     h, w = next(v for k, v in batch.items() if k != "K").shape[-2:]
     items = []
     for i in range(n):
         item = {k: v[i : i + 1] for k, v in batch.items()}
-        r = torch.rand(6, generator=generator).tolist()
-        if min_crop < 1.0:
+        r = torch.rand(7, generator=generator).tolist()
+        aspect = size[1] / size[0]
+        if max_aspect is not None:
+            aspect += (max_aspect - aspect) * r[6]
+        if min_crop < 1.0 or max_aspect is not None:
             side = min_crop + (1 - min_crop) * r[0]
-            ch = int(round(min(h, w * size[0] / size[1]) * side))
-            cw = int(round(min(w, h * size[1] / size[0]) * side))
+            ch = int(round(min(h, w / aspect) * side))
+            cw = int(round(min(w, h * aspect) * side))
             top, left = int(r[1] * (h - ch + 1)), int(r[2] * (w - cw + 1))
             top, left = min(top, h - ch), min(left, w - cw)
             for k, v in item.items():
@@ -99,6 +111,63 @@ def gaussian_blur(images: torch.Tensor, sigma: float) -> torch.Tensor:
     x = F.pad(images, (radius, radius, radius, radius), mode="reflect")
     x = F.conv2d(x, kernel.view(1, 1, 1, -1).expand(c, 1, 1, -1), groups=c)
     return F.conv2d(x, kernel.view(1, 1, -1, 1).expand(c, 1, -1, 1), groups=c)
+
+
+def denoise_renders(colours: torch.Tensor, strength: float) -> torch.Tensor:
+    """(N, 3, H, W) uint8 renders with their Monte Carlo grain removed by non-local means.
+
+    Path-traced glass is noisier than the diffuse surfaces around it; OpenCV's
+    ``fastNlMeansDenoisingColored`` (filter strength ``strength`` in 8-bit levels, for luminance
+    and colour alike) takes most of that grain out before :func:`simulate_camera` adds noise that is
+    the same on every pixel. About 0.1 s a 256x192 frame, so it is done once per training run.
+    """
+    import cv2
+
+    h = float(strength)
+    frames = colours.permute(0, 2, 3, 1).contiguous().numpy()
+    out = np.stack([cv2.fastNlMeansDenoisingColored(np.ascontiguousarray(f), None, h, h, 5, 15) for f in frames])
+    return torch.from_numpy(out).permute(0, 3, 1, 2).contiguous()
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """What a real camera does to every pixel of a photo, drawn per frame (none of it in the paper).
+
+    Each frame is blurred by a Gaussian of sigma in [0, ``max_blur``] px (optics, demosaicing), gets
+    Poisson-Gaussian sensor noise of variance ``shot * x + read`` with ``shot`` in [0, ``max_shot``]
+    and ``read`` in [0, ``max_read``] (x in [0, 1]), and is JPEG-compressed at a quality drawn from
+    ``jpeg_quality``. Each step happens with probability ``p``. The defaults bracket an Intel
+    RealSense D435's colour stream: about 1-4 grey levels of noise at mid-grey, quality 70-95 JPEGs.
+    """
+
+    max_blur: float = 1.0
+    max_shot: float = 4e-4
+    max_read: float = 1e-4
+    jpeg_quality: tuple[int, int] = (60, 95)
+    p: float = 0.8
+
+
+def simulate_camera(images: torch.Tensor, generator: torch.Generator, camera: CameraModel) -> torch.Tensor:
+    """(B, 3, H, W) images in [0, 1], each passed through its own draw of ``camera``."""
+    import cv2
+
+    out = []
+    for image in images:
+        r = torch.rand(6, generator=generator).tolist()
+        x = image[None]
+        if r[0] < camera.p:
+            x = gaussian_blur(x, r[1] * camera.max_blur)
+        if r[2] < camera.p:
+            variance = r[3] * camera.max_shot * x + torch.rand((), generator=generator) * camera.max_read
+            x = (x + variance.sqrt() * torch.randn(x.shape, generator=generator)).clamp(0, 1)
+        if r[4] < camera.p:
+            lo, hi = camera.jpeg_quality
+            bgr = np.ascontiguousarray((x[0].permute(1, 2, 0) * 255).round().to(torch.uint8).numpy()[..., ::-1])
+            _, encoded = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(lo + (hi - lo) * r[5])])
+            rgb = np.ascontiguousarray(cv2.imdecode(encoded, cv2.IMREAD_COLOR)[..., ::-1])
+            x = torch.from_numpy(rgb).permute(2, 0, 1)[None].float() / 255
+        out.append(x)
+    return torch.cat(out)
 
 
 def random_blur(images: torch.Tensor, generator: torch.Generator, max_sigma: float) -> torch.Tensor:

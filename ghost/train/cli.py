@@ -80,6 +80,9 @@ def add_train_arguments(subparsers: argparse._SubParsersAction) -> None:
                            help="override one field of the stage's preset config, e.g. resnet_depths=[2,2,2,2] (repeatable)")
             p.add_argument("--min-crop", type=float, default=0.75,
                            help="smallest random crop side, as a fraction of the frame (1 = no cropping)")
+            p.add_argument("--max-aspect", type=float, metavar="W/H",
+                           help="draw each crop's aspect between the resolution's and this one (1.78: 16:9 photos "
+                                "squeezed to the model size, as the pipeline does) (default: the resolution's)")
         if stage == "transdino":
             p.add_argument("--bce-weight", type=float, default=0.0,
                            help="weight of an extra binary cross-entropy term (0 = the paper's Dice + IoU)")
@@ -89,6 +92,12 @@ def add_train_arguments(subparsers: argparse._SubParsersAction) -> None:
             p.add_argument("--blur-sigma", type=float, default=0.0, metavar="PIXELS",
                            help="blur each training frame by a Gaussian of sigma drawn from [0, PIXELS], so that the "
                                 "renders' Monte Carlo noise is no cue for glass (0 = no blur)")
+            p.add_argument("--denoise", type=float, default=0.0, metavar="H",
+                           help="denoise the training frames once by non-local means of this strength in 8-bit levels "
+                                "(0 = off), taking out the renders' Monte Carlo grain")
+            p.add_argument("--camera", action="store_true",
+                           help="pass every training frame through a camera model (blur, sensor noise, JPEG) applied "
+                                "to every pixel alike (ghost.train.augment.CameraModel)")
         if stage == "geosemtransnet":
             p.add_argument("--opaque-weight", type=float, default=0.0,
                            help="weight of the extra L1 term towards opaque-rgb-imgs (0 = the paper's objective; "
@@ -171,7 +180,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         "bf16": args.bf16,
     }
     # The options that make this run differ from the paper's recipe, so the weights say how they were made.
-    for option in ("inputs", "bce_weight", "background_negatives", "blur_sigma", "opaque_weight", "object_weight", "min_crop"):
+    for option in ("inputs", "bce_weight", "background_negatives", "blur_sigma", "denoise", "camera", "opaque_weight",
+                   "object_weight", "min_crop", "max_aspect"):
         if hasattr(args, option):
             provenance[option] = getattr(args, option)
     if getattr(args, "config", None):

@@ -32,7 +32,7 @@ from ghost.checkpoint import (INIT_ONLY_FIELDS, LITE_BACKBONE_DIM, MANIFEST, loa
 from ghost.models.registry import NETWORKS, build_network, preset_config
 from ghost.models.transdecomp import reconstruct
 from ghost.pipeline import MASK_THRESHOLD  # validation cuts at the pipeline's default, whatever a manifest ships
-from ghost.train.augment import augment_batch, random_blur, resize_batch
+from ghost.train.augment import CameraModel, augment_batch, denoise_renders, random_blur, resize_batch, simulate_camera
 from ghost.train.cache import decode
 
 FIELDS = ("rgb", "mask", "normals", "background", "opaque_rgb", "K")
@@ -103,13 +103,14 @@ class StageTask:
     def __init__(self, train: dict[str, torch.Tensor], val: dict[str, torch.Tensor], size: tuple[int, int],
                  *, upstream: dict[str, nn.Module], inputs: str = "gt", min_crop: float = 0.75,
                  val_limit: int | None = None, net_size: str = "lite",
-                 config_overrides: dict[str, Any] | None = None) -> None:
+                 config_overrides: dict[str, Any] | None = None, max_aspect: float | None = None) -> None:
         self.train_data = {k: v for k, v in train.items() if k in FIELDS}
         n = val["rgb"].shape[0] if val_limit is None else min(val_limit, val["rgb"].shape[0])
         self.val = resize_batch({k: decode(k, v[:n]) for k, v in val.items() if k in FIELDS}, size)
         self.num_items = train["rgb"].shape[0]
         self.size = size
         self.min_crop = min_crop
+        self.max_aspect = max_aspect
         self.inputs = inputs
         self.upstream = upstream
         self.net_size = net_size
@@ -128,7 +129,7 @@ class StageTask:
 
     def batch(self, indices: torch.Tensor, generator: torch.Generator) -> dict[str, torch.Tensor]:
         raw = {k: decode(k, v[indices]) for k, v in self.train_data.items()}
-        return augment_batch(raw, self.size, generator, min_crop=self.min_crop)
+        return augment_batch(raw, self.size, generator, min_crop=self.min_crop, max_aspect=self.max_aspect)
 
     def val_batches(self, batch_size: int = 16):
         n = self.val["rgb"].shape[0]
@@ -175,13 +176,21 @@ class TransDINOTask(StageTask):
     ``blur_sigma`` > 0 (not in the paper) blurs every training frame by a Gaussian of sigma drawn
     uniformly from [0, ``blur_sigma``] pixels, so that the renders' Monte Carlo noise, stronger on
     glass than elsewhere, stops being a cue (:func:`ghost.train.augment.random_blur`).
+
+    ``denoise`` > 0 and ``camera`` (not in the paper) take that cue away the other way round: the
+    training frames are denoised once (:func:`ghost.train.augment.denoise_renders`, strength
+    ``denoise``), then every batch passes through a camera model that blurs, adds sensor noise to
+    and JPEG-compresses every pixel alike (:func:`ghost.train.augment.simulate_camera`).
     """
 
     stage = "transdino"
 
     def __init__(self, *args, bce_weight: float = 0.0, background_negatives: float = 0.0, blur_sigma: float = 0.0,
-                 **kwargs) -> None:
+                 denoise: float = 0.0, camera: CameraModel | None = None, **kwargs) -> None:
         super().__init__(*args, **kwargs)
+        if denoise > 0:
+            self.train_data["rgb"] = denoise_renders(self.train_data["rgb"], denoise)
+        self.camera = camera
         if not 0.0 <= background_negatives < 1.0:
             raise SystemExit(f"--background-negatives must lie in [0, 1), not {background_negatives}")
         if background_negatives > 0 and "background" not in self.train_data:
@@ -210,6 +219,8 @@ class TransDINOTask(StageTask):
             b["rgb"] = torch.where(shown_empty, b["background"], b["rgb"])
             b["mask"] = b["mask"] * ~shown_empty
         b["rgb"] = random_blur(b["rgb"], generator, self.blur_sigma)
+        if self.camera is not None:
+            b["rgb"] = simulate_camera(b["rgb"], generator, self.camera)
         return b
 
     def loss(self, indices, generator):
@@ -397,13 +408,15 @@ def make_task(args, train_cache, val_cache) -> StageTask:
         init_config = read_run_stage_info(args.init, args.stage)["config"]  # its weights are loaded below
         overrides = {**{k: v for k, v in init_config.items() if k not in INIT_ONLY_FIELDS}, **overrides}
     kwargs = dict(upstream=upstream, inputs=args.inputs, val_limit=args.val_limit, net_size=args.size,
-                  config_overrides=overrides, min_crop=args.min_crop)
+                  config_overrides=overrides, min_crop=args.min_crop, max_aspect=args.max_aspect)
     if args.stage == "geosemtransnet":
         kwargs["opaque_weight"] = args.opaque_weight
     if args.stage == "transdino":
         kwargs["bce_weight"] = args.bce_weight
         kwargs["background_negatives"] = args.background_negatives
         kwargs["blur_sigma"] = args.blur_sigma
+        kwargs["denoise"] = args.denoise
+        kwargs["camera"] = CameraModel() if args.camera else None
     task = TASKS[args.stage](train_cache, val_cache, args.resolution, **kwargs)
     if args.init is not None:
         grown = tuple(block for field, block in GROWN_BLOCKS.get(args.stage, {}).items()
