@@ -79,12 +79,9 @@ class TransDINOConfig:
         decoder_convs: 3x3 conv + BN + ReLU layers per decoder block ("stacked convolutions").
         image_skip_channels: width of a full-resolution image stream for an
             :class:`ImageGuidedRefinement` after the decoder; 0 (the paper's decoder, the default)
-            leaves it out. Not in the paper: the ResNet's finest skip is at stride 4, and on
-            synth-v1/val the pixels within 2 px of the true outline cost GHOST-lite v3.3 3.7 points of
-            mIoU (an oracle that corrects only them lifts 0.868 to 0.905), far more than the stride-2
-            output alone explains (the true masks taken to 3/4 resolution and back keep 0.99).
-            Fine-tuned on the shipped network it gained nothing against a control (model card), so
-            GHOST-lite leaves it at 0.
+            leaves it out. Not in the paper: the RGB stream's finest skip is at stride 4, and this
+            block lets the image itself move the outline onto its edges. GHOST-lite leaves it at 0
+            (docs/experiments.md has the comparison).
     """
 
     dino_dim: int = 384
