@@ -121,6 +121,37 @@ def test_mono_export_rebuilds_the_trained_input_width(frames, tmp_path):
     assert json.loads((tmp_path / "mono-lite" / "config.json").read_text())["config"]["input_width"] == SIZE[1]
 
 
+def test_mono_lite_on_an_imagenet_efficientnet_trains_and_reloads_without_the_imagenet_file(frames, tmp_path):
+    import argparse
+    import json
+
+    from safetensors.torch import save_file
+
+    from ghost.backbones import EfficientNetLite
+    from ghost.downstream.mono import MonoLiteConfig, load_mono
+    from ghost.train.cli import cmd_export
+    from ghost.train.mono_task import MonoTask
+
+    imagenet = tmp_path / "lite0.safetensors"
+    torch.manual_seed(0)
+    save_file(EfficientNetLite(classifier=True).state_dict(), str(imagenet), metadata={"variant": "efficientnet-lite0"})
+    config = MonoLiteConfig(input_width=SIZE[1], encoder="efficientnet-lite0", encoder_weights=str(imagenet))
+    task = MonoTask(frames, frames, SIZE, config)
+    stem = task.model.efficientnet._conv_stem.weight.clone()
+    train(task, _config(max_steps=2, checkpoint_every=2), tmp_path, progress=False, log=lambda _: None)
+    assert torch.equal(task.model.efficientnet._conv_stem.weight, stem)  # frozen up to stride 8
+
+    cmd_export(argparse.Namespace(stage="mono", run=tmp_path, resolution=(96, 128)))
+    saved = json.loads((tmp_path / "mono-lite" / "config.json").read_text())["config"]
+    assert saved["encoder"] == "efficientnet-lite0" and saved["encoder_weights"] is None
+    imagenet.unlink()  # the mono-lite directory alone must be enough
+    model, _ = load_mono(tmp_path / "mono-lite")
+    task.model.eval()
+    rgb = torch.rand(1, 3, *SIZE)
+    with torch.no_grad():
+        torch.testing.assert_close(model(rgb), task.model(rgb), atol=2e-2, rtol=1e-2)  # the file is float16
+
+
 def _fine_tune_shipped_transdino_args(size, config=None):
     """`ghost train transdino`'s parsed arguments for `--backbone W --init W` with W the shipped weights."""
     import argparse
@@ -130,7 +161,7 @@ def _fine_tune_shipped_transdino_args(size, config=None):
     return argparse.Namespace(stage="transdino", backbone=DEFAULT_WEIGHTS_DIR, init=DEFAULT_WEIGHTS_DIR,
                               transdecomp_run=None, dafnet_run=None, inputs="gt", val_limit=None, size="lite",
                               config=config, min_crop=0.5, bce_weight=1.0, resolution=size,
-                              background_negatives=0.0, blur_sigma=0.0)
+                              background_negatives=0.0, blur_sigma=0.0, denoise=0.0, camera=False, max_aspect=None)
 
 
 def test_transdino_fine_tunes_from_the_shipped_weights_directory():

@@ -30,6 +30,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from ghost.backbones import efficientnet_lite_encoder, efficientnet_lite_pyramid_channels
 from ghost.downstream.base import DepthPrediction
 from ghost.downstream.common import check_rgb
 
@@ -52,6 +53,13 @@ class MonoLiteConfig:
     canonical_fx: the canonical focal length in image widths.
     depth_offset: log of the depth the head predicts at zero output (metres, canonical camera);
         centred on synth-v1's distances so training starts near the answer.
+    encoder: "conv" (the residual encoder sized by ``widths`` and ``blocks``) or an ImageNet
+        EfficientNet-Lite ("efficientnet-lite0", ...), whose outputs at strides 2-32 replace the five
+        levels: a prior for scale and shape learned from real photos, which renders alone lack.
+    encoder_weights: a ``ghost convert``-ed EfficientNet-Lite file loaded at construction (the
+        ImageNet start of training); None when the weights come with a mono-lite directory.
+    encoder_frozen_stride: the EfficientNet-Lite's stem and blocks up to this stride keep their
+        ImageNet weights and BatchNorm statistics while training.
     """
 
     widths: tuple[int, ...] = (32, 48, 96, 160, 224)
@@ -60,6 +68,9 @@ class MonoLiteConfig:
     input_width: int = 128
     canonical_fx: float = 0.866
     depth_offset: float = math.log(0.6)
+    encoder: str = "conv"
+    encoder_weights: str | None = None
+    encoder_frozen_stride: int = 8
 
 
 class ResidualBlock(nn.Module):
@@ -111,12 +122,16 @@ class MonoLite(nn.Module):
         self.config = config
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
-        widths, blocks = tuple(config.widths), tuple(config.blocks)
-        levels, c_in = [], 3
-        for width, n in zip(widths, blocks):
-            levels.append(nn.Sequential(_down(c_in, width), *(ResidualBlock(width) for _ in range(n))))
-            c_in = width
-        self.encoder = nn.ModuleList(levels)
+        if config.encoder == "conv":
+            widths, blocks = tuple(config.widths), tuple(config.blocks)
+            levels, c_in = [], 3
+            for width, n in zip(widths, blocks):
+                levels.append(nn.Sequential(_down(c_in, width), *(ResidualBlock(width) for _ in range(n))))
+                c_in = width
+            self.encoder = nn.ModuleList(levels)
+        else:
+            widths = efficientnet_lite_pyramid_channels(config.encoder, self.ENCODER_STRIDES)
+            self.efficientnet = efficientnet_lite_encoder(config.encoder, config.encoder_weights, config.encoder_frozen_stride)
         self.context = nn.Sequential(nn.Linear(widths[-1], widths[-1]), nn.ReLU(inplace=True), nn.Linear(widths[-1], widths[-1]))
         ups, c = [], widths[-1]
         skips = list(widths[:-1][::-1]) + [0]  # the last up-step returns to full resolution without a skip
@@ -128,13 +143,30 @@ class MonoLite(nn.Module):
         nn.init.zeros_(self.head.weight)
         nn.init.zeros_(self.head.bias)
 
-    def forward(self, rgb: torch.Tensor) -> torch.Tensor:
-        """Log of the canonical-camera depth in metres."""
+    ENCODER_STRIDES = (2, 4, 8, 16, 32)
+
+    def train(self, mode: bool = True) -> MonoLite:
+        super().train(mode)
+        if mode and self.config.encoder != "conv":
+            for layer in self.efficientnet.early_layers(self.config.encoder_frozen_stride):
+                layer.eval()  # frozen layers keep their ImageNet BatchNorm statistics
+        return self
+
+    def encode(self, rgb: torch.Tensor) -> list[torch.Tensor]:
+        """The encoder's maps at strides 2, 4, 8, 16 and 32, finest first."""
+        if self.config.encoder != "conv":
+            return list(self.efficientnet.pyramid(rgb, self.ENCODER_STRIDES))
         x = (rgb - self.mean) / self.std
         feats = []
         for level in self.encoder:
             x = level(x)
             feats.append(x)
+        return feats
+
+    def forward(self, rgb: torch.Tensor) -> torch.Tensor:
+        """Log of the canonical-camera depth in metres."""
+        feats = self.encode(rgb)
+        x = feats[-1]
         x = x + self.context(x.mean(dim=(2, 3)))[:, :, None, None]
         skips = feats[:-1][::-1] + [None]
         for up, skip in zip(self.decoder, skips):
@@ -155,7 +187,8 @@ def save_mono(root: str | Path, model: MonoLite, provenance: dict, *, dtype: tor
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     save_module(model, root / "model.safetensors", dtype=dtype)
-    info = {"format_version": FORMAT_VERSION, "config": dataclasses.asdict(model.config), "provenance": provenance}
+    config = {**dataclasses.asdict(model.config), "encoder_weights": None}  # the weights are in model.safetensors
+    info = {"format_version": FORMAT_VERSION, "config": config, "provenance": provenance}
     (root / "config.json").write_text(json.dumps(info, indent=2) + "\n")
     return root
 
@@ -174,7 +207,7 @@ def load_mono(root: str | Path) -> tuple[MonoLite, dict]:
     info = json.loads(config_path.read_text())
     if info.get("format_version") != FORMAT_VERSION:
         raise ValueError(f"{config_path} has format_version {info.get('format_version')!r}; expected {FORMAT_VERSION}")
-    model = MonoLite(MonoLiteConfig(**info["config"]))
+    model = MonoLite(MonoLiteConfig(**{**info["config"], "encoder_weights": None}))
     load_module(model, weights_path)  # checks every key and shape, naming the file and tensor at fault
     return model.eval(), info
 

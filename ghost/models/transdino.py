@@ -33,9 +33,8 @@ from ghost.backbones import (
     IMAGENET_MEAN,
     IMAGENET_STD,
     DinoFeatures,
-    EfficientNetLite,
+    efficientnet_lite_encoder,
     efficientnet_lite_pyramid_channels,
-    load_efficientnet_lite,
 )
 from ghost.models.blocks import sincos_position_embedding_2d
 
@@ -189,21 +188,6 @@ def build_resnet(config: TransDINOConfig) -> nn.Module:
     if found != expected:
         raise ValueError(f"ResNet weights at {path} are for {found}, but the TransDINO config asks for {expected}")
     return model
-
-
-def build_efficientnet(config: TransDINOConfig) -> EfficientNetLite:
-    """The RGB stream as an EfficientNet-Lite, random or from ``config.rgb_encoder_weights``.
-
-    Raises:
-        FileNotFoundError: ``rgb_encoder_weights`` is set but is no file (the message says how to make it).
-        ValueError: the file holds another variant than ``config.rgb_encoder``.
-    """
-    if config.rgb_encoder_weights is None:
-        return EfficientNetLite(config.rgb_encoder)
-    model = load_efficientnet_lite(config.rgb_encoder_weights)
-    if model.variant != config.rgb_encoder:
-        raise ValueError(f"{config.rgb_encoder_weights} holds {model.variant}, but the TransDINO config asks for {config.rgb_encoder}")
-    return model.train()
 
 
 class SemanticEncoder(nn.Module):
@@ -393,10 +377,9 @@ class TransDINO(nn.Module):
         if config.rgb_encoder == "resnet":
             self.resnet = build_resnet(config)
         else:
-            self.efficientnet = build_efficientnet(config)
-            self._frozen_rgb = self.efficientnet.early_layers(config.rgb_encoder_frozen_stride)
-            for layer in self._frozen_rgb:
-                layer.requires_grad_(False)
+            self.efficientnet = efficientnet_lite_encoder(
+                config.rgb_encoder, config.rgb_encoder_weights, config.rgb_encoder_frozen_stride
+            )
         self.semantic_encoder = SemanticEncoder(config.dino_dim, c_u)
         self.trans_fusion = TransFusionChannelAttn(
             c_u, config.attn_heads, pos_encoding=config.cross_attn_pos_encoding, reduction=config.channel_reduction
@@ -411,8 +394,9 @@ class TransDINO(nn.Module):
 
     def train(self, mode: bool = True) -> TransDINO:
         super().train(mode)
-        for layer in getattr(self, "_frozen_rgb", ()):
-            layer.eval()  # frozen layers keep their ImageNet BatchNorm statistics
+        if mode and self.config.rgb_encoder != "resnet":
+            for layer in self.efficientnet.early_layers(self.config.rgb_encoder_frozen_stride):
+                layer.eval()  # frozen layers keep their ImageNet BatchNorm statistics
         return self
 
     def encode_rgb(self, rgb: torch.Tensor) -> tuple[torch.Tensor, ...]:
@@ -456,6 +440,5 @@ __all__ = [
     "TransDINOConfig",
     "TransDINODecoder",
     "TransFusionChannelAttn",
-    "build_efficientnet",
     "build_resnet",
 ]

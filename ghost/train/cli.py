@@ -76,13 +76,16 @@ def add_train_arguments(subparsers: argparse._SubParsersAction) -> None:
             p.add_argument("--transdecomp-run", type=Path, help="a trained transdecomp run folder (alpha and F inputs)")
             p.add_argument("--dafnet-run", type=Path, help="a trained dafnet run folder (normals, for --inputs predicted)")
             p.add_argument("--init", type=Path, help="start from this run folder's or weights directory's weights (fine-tuning)")
-            p.add_argument("--config", type=_config_item, action="append", metavar="FIELD=JSON",
-                           help="override one field of the stage's preset config, e.g. resnet_depths=[2,2,2,2] (repeatable)")
             p.add_argument("--min-crop", type=float, default=0.75,
                            help="smallest random crop side, as a fraction of the frame (1 = no cropping)")
-            p.add_argument("--max-aspect", type=float, metavar="W/H",
-                           help="draw each crop's aspect between the resolution's and this one (1.78: 16:9 photos "
-                                "squeezed to the model size, as the pipeline does) (default: the resolution's)")
+        p.add_argument("--config", type=_config_item, action="append", metavar="FIELD=JSON",
+                       help="override one field of the stage's preset config, e.g. resnet_depths=[2,2,2,2] (repeatable)")
+        p.add_argument("--max-aspect", type=float, metavar="W/H",
+                       help="draw each crop's aspect between the resolution's and this one (1.78: 16:9 photos "
+                            "squeezed to the model size, as the pipeline does) (default: the resolution's)")
+        p.add_argument("--camera", action="store_true",
+                       help="pass every training image through a camera model (blur, sensor noise, JPEG) applied "
+                            "to every pixel alike (ghost.train.augment.CameraModel)")
         if stage == "transdino":
             p.add_argument("--bce-weight", type=float, default=0.0,
                            help="weight of an extra binary cross-entropy term (0 = the paper's Dice + IoU)")
@@ -95,9 +98,6 @@ def add_train_arguments(subparsers: argparse._SubParsersAction) -> None:
             p.add_argument("--denoise", type=float, default=0.0, metavar="H",
                            help="denoise the training frames once by non-local means of this strength in 8-bit levels "
                                 "(0 = off), taking out the renders' Monte Carlo grain")
-            p.add_argument("--camera", action="store_true",
-                           help="pass every training frame through a camera model (blur, sensor noise, JPEG) applied "
-                                "to every pixel alike (ghost.train.augment.CameraModel)")
         if stage == "geosemtransnet":
             p.add_argument("--opaque-weight", type=float, default=0.0,
                            help="weight of the extra L1 term towards opaque-rgb-imgs (0 = the paper's objective; "
@@ -198,7 +198,16 @@ def _make_task(args, train_cache, val_cache):
     if args.stage == "mono":
         from ghost.train.mono_task import MonoTask
 
-        task = MonoTask(train_cache, val_cache, args.resolution, val_limit=args.val_limit, object_weight=args.object_weight)
+        import dataclasses
+
+        from ghost.downstream.mono import MonoLiteConfig
+        from ghost.train.augment import CameraModel
+
+        overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in dict(args.config or []).items()}
+        config = dataclasses.replace(MonoLiteConfig(input_width=args.resolution[1]), **overrides)
+        task = MonoTask(train_cache, val_cache, args.resolution, config, val_limit=args.val_limit,
+                        object_weight=args.object_weight, max_aspect=args.max_aspect,
+                        camera=CameraModel() if args.camera else None)
         if args.init is not None:
             from ghost.downstream.mono import load_mono
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 
 from ghost.downstream.mono import MonoLite, MonoLiteConfig, focal_scale
-from ghost.train.augment import augment_batch, resize_batch
+from ghost.train.augment import CameraModel, augment_batch, resize_batch, simulate_camera
 from ghost.train.cache import decode
 
 
@@ -46,8 +46,11 @@ def mono_loss(log_pred: torch.Tensor, depth: torch.Tensor, scale: torch.Tensor,
 class MonoTask:
     def __init__(self, train: dict[str, torch.Tensor], val: dict[str, torch.Tensor], size: tuple[int, int],
                  config: MonoLiteConfig | None = None, *, min_crop: float = 0.6, val_limit: int | None = None,
-                 object_weight: float = 1.0) -> None:
+                 object_weight: float = 1.0, max_aspect: float | None = None,
+                 camera: CameraModel | None = None) -> None:
         self.config = config or MonoLiteConfig(input_width=size[1])
+        self.max_aspect = max_aspect
+        self.camera = camera
         self.model = MonoLite(self.config)
         self.trainable = {"mono": self.model}
         self.size = size
@@ -68,7 +71,9 @@ class MonoTask:
     def loss(self, indices, generator):
         batch = {"opaque_rgb": decode("opaque_rgb", self.images[indices]), "depth": decode("depth", self.depths[indices]),
                  "mask": decode("mask", self.masks[indices]), "K": self.K[indices]}
-        batch = augment_batch(batch, self.size, generator, min_crop=self.min_crop)
+        batch = augment_batch(batch, self.size, generator, min_crop=self.min_crop, max_aspect=self.max_aspect)
+        if self.camera is not None:
+            batch["opaque_rgb"] = simulate_camera(batch["opaque_rgb"], generator, self.camera)
         scale = focal_scale(batch["K"], self.size[1], self.config.canonical_fx)
         weight = 1 + (self.object_weight - 1) * batch["mask"] if self.object_weight != 1 else None
         return mono_loss(self.model(batch["opaque_rgb"]), batch["depth"], scale, weight)
