@@ -28,15 +28,23 @@ def test_embedded_weights_are_trained_and_within_40_mb():
     assert sum(path.stat().st_size for path in weights) <= 40_000_000
 
 
-def test_embedded_ghost_finds_the_glass_and_lowers_mono_lite_errors(tmp_path):
-    """On the four bundled val frames (never trained on): TransDINO finds most of the glass, and
-    mono-lite's depth and normal errors inside the mask drop on the GHOST composite."""
+def test_embedded_ghost_finds_the_glass_and_lowers_mono_lite_normal_error(tmp_path):
+    """On the four bundled val frames (never trained on), what the app opens on: TransDINO finds most
+    of the glass, and mono-lite's normals inside the mask improve on the GHOST composite."""
     evaluate(ASSETS / "samples", get_depth_model("mono-lite"), GhostPipeline.from_pretrained(), tmp_path)
     summary = json.loads((tmp_path / "summary.json").read_text())
     stages = json.loads((tmp_path / "stages.json").read_text())
     assert stages["transdino"]["miou"] > 0.8
-    assert summary["ghost"]["rmse"] < 0.95 * summary["raw"]["rmse"]
-    assert summary["ghost"]["normal_mean"] < 0.95 * summary["raw"]["normal_mean"]
+    assert summary["ghost"]["normal_mean"] < 0.9 * summary["raw"]["normal_mean"]
+
+
+def test_embedded_ghost_lowers_mono_lite_errors_on_val(synth_val_dir, tmp_path):
+    """On the first 20 synth-v1 val frames: four frames are too few for depth, where one frame's
+    repaint can cost more than three others gain."""
+    evaluate(synth_val_dir, get_depth_model("mono-lite"), GhostPipeline.from_pretrained(), tmp_path, limit=20)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["ghost"]["rmse"] < 0.9 * summary["raw"]["rmse"]
+    assert summary["ghost"]["normal_mean"] < 0.9 * summary["raw"]["normal_mean"]
 
 
 def test_embedded_transdino_finds_the_glass_in_real_photos(cleargrasp_real_dir, tmp_path):
