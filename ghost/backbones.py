@@ -307,6 +307,7 @@ class EfficientNetLite(nn.Module):
             c_in = c_out
         self._blocks = nn.ModuleList(blocks)
         self.pyramid_channels = efficientnet_lite_pyramid_channels(variant)
+        self.frozen_stride = 0  # see freeze_to
         if classifier:
             self._conv_head = SamePadConv2d(c_in, 1280, 1, tf_same=tf_same)
             self._bn1 = _batch_norm(1280)
@@ -314,6 +315,20 @@ class EfficientNetLite(nn.Module):
 
     def normalise(self, rgb: torch.Tensor) -> torch.Tensor:
         return (rgb - self.mean) / self.std
+
+    def freeze_to(self, stride: int) -> EfficientNetLite:
+        """Keep the stem and the blocks up to ``stride`` as they are: no gradient, and their
+        BatchNorm statistics frozen however ``train()`` is called (0: nothing frozen)."""
+        self.frozen_stride = stride
+        for layer in self.early_layers(stride):
+            layer.requires_grad_(False)
+        return self.train(self.training)
+
+    def train(self, mode: bool = True) -> EfficientNetLite:
+        super().train(mode)
+        for layer in self.early_layers(self.frozen_stride):
+            layer.eval()
+        return self
 
     def early_layers(self, stride: int) -> list[nn.Module]:
         """The stem and every block whose output stride is at most ``stride`` (none for 0)."""
@@ -343,8 +358,7 @@ class EfficientNetLite(nn.Module):
 
 def efficientnet_lite_encoder(variant: str, weights: str | Path | None, frozen_stride: int) -> EfficientNetLite:
     """An EfficientNet-Lite for a U-Net encoder: random, or ImageNet's from a converted ``weights``
-    file; the stem and blocks up to ``frozen_stride`` get no gradient (the owner keeps them in eval
-    mode, see :meth:`EfficientNetLite.early_layers`).
+    file, with the stem and blocks up to ``frozen_stride`` frozen (:meth:`EfficientNetLite.freeze_to`).
 
     Raises:
         ValueError: ``weights`` holds another variant.
@@ -352,9 +366,7 @@ def efficientnet_lite_encoder(variant: str, weights: str | Path | None, frozen_s
     model = EfficientNetLite(variant) if weights is None else load_efficientnet_lite(weights).train()
     if model.variant != variant:
         raise ValueError(f"{weights} holds {model.variant}, but the config asks for {variant}")
-    for layer in model.early_layers(frozen_stride):
-        layer.requires_grad_(False)
-    return model
+    return model.freeze_to(frozen_stride)
 
 
 def load_efficientnet_lite(path: str | Path, *, classifier: bool = False) -> EfficientNetLite:

@@ -145,13 +145,6 @@ class MonoLite(nn.Module):
 
     ENCODER_STRIDES = (2, 4, 8, 16, 32)
 
-    def train(self, mode: bool = True) -> MonoLite:
-        super().train(mode)
-        if mode and self.config.encoder != "conv":
-            for layer in self.efficientnet.early_layers(self.config.encoder_frozen_stride):
-                layer.eval()  # frozen layers keep their ImageNet BatchNorm statistics
-        return self
-
     def encode(self, rgb: torch.Tensor) -> list[torch.Tensor]:
         """The encoder's maps at strides 2, 4, 8, 16 and 32, finest first."""
         if self.config.encoder != "conv":

@@ -392,13 +392,6 @@ class TransDINO(nn.Module):
                        if config.image_skip_channels else None)
         self.head = nn.Conv2d(config.decoder_channels[-1], 1, 1)
 
-    def train(self, mode: bool = True) -> TransDINO:
-        super().train(mode)
-        if mode and self.config.rgb_encoder != "resnet":
-            for layer in self.efficientnet.early_layers(self.config.rgb_encoder_frozen_stride):
-                layer.eval()  # frozen layers keep their ImageNet BatchNorm statistics
-        return self
-
     def encode_rgb(self, rgb: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """F_rgb^1..4, strides 4, 8, 16, 32, from ``rgb`` in [0, 1]; each encoder normalises as it was trained."""
         if self.config.rgb_encoder != "resnet":
