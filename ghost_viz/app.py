@@ -1,9 +1,11 @@
 """``ghost-viz``: the viser app. Drop in a photo of glass, see every GHOST layer and both depths in 3D.
 
     ghost-viz [--host 127.0.0.1] [--port 8080] [--weights DIR] [--depth NAME] [--data DIR] [--session-dir DIR]
+              [--allow-origin http://HOST:PORT ...]
 
 The server binds loopback unless told otherwise (viser has no authentication: reach it from another
-machine through ``ssh -L 8080:127.0.0.1:8080``). It loads the models once, processes a sample so the
+machine through ``ssh -L 8080:127.0.0.1:8080``), and its websocket accepts only pages served by itself
+(``ghost_viz.origin``; docs/RELIABILITY.md). It loads the models once, processes a sample so the
 first view is not empty, and then gives every browser tab its own ``Tab`` (GUI, state, scene, rerun
 recording). All model calls of all tabs share one ``ModelQueue``.
 """
@@ -26,6 +28,8 @@ from ghost.downstream.common import add_depth_model_arguments, depth_model_optio
 
 from ghost_viz.engine import Engine
 from ghost_viz.inputs import fit_for_models
+from ghost_viz.origin import OriginPolicy, guard_handshakes
+from ghost_viz.rerun_log import MAX_RECORDING_BYTES, repair_recordings
 from ghost_viz.scene import MAX_CLOUD_POINTS, Cloud, build_clouds
 from ghost_viz.state import RunOptions, RunResult
 from ghost_viz.tab import Tab
@@ -65,18 +69,31 @@ class GhostVizApp:
         session_dir: str | Path = "ghost-viz-sessions",
         max_points: int = MAX_CLOUD_POINTS,
         preload: bool = True,
+        allow_origins: tuple[str, ...] = (),
+        max_recording_bytes: int = MAX_RECORDING_BYTES,
     ) -> None:
         self.engine = engine
         self.queue = ModelQueue()
+        # Decoding an upload can take hundreds of MB; one at a time bounds what concurrent uploads hold.
+        self.decode_queue = ModelQueue(max_pending=8, name="ghost-viz-decode")
         self.dataset = open_dataset(data) if data else self._bundled_samples()
         self.frame_names: list[str] = list(self.dataset.names) if self.dataset is not None else []
         self.session_dir = Path(session_dir)
         self.session_dir.mkdir(parents=True, exist_ok=True)
+        self.max_recording_bytes = max_recording_bytes
+        for path in repair_recordings(self.session_dir):
+            log.warning("recording %s was left open by a crash; its footer is restored", path)
         self.max_points = max_points
         self.tabs: dict[int, Tab] = {}
         self._tabs_lock = threading.Lock()
+        # A browser may close its tab while _on_connect still builds it: such ids are remembered here
+        # so that the tab is closed as soon as it exists, instead of living on with nobody to see it.
+        self._connecting: set[int] = set()
+        self._gone_while_connecting: set[int] = set()
         self.initial: Initial | None = self._preload() if preload else None
-        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        self.origin_policy = OriginPolicy.with_extra(host, allow_origins)
+        with guard_handshakes(self.origin_policy):
+            self.server = viser.ViserServer(host=host, port=port, verbose=False)
         self.server.gui.configure_theme(control_width="large", show_share_button=False, brand_color=(30, 110, 190))
         self.server.gui.main_panel.dock_right()
         self.server.on_client_connect(self._on_connect)
@@ -119,13 +136,25 @@ class GhostVizApp:
         return sample, result, cache, clouds, notes + cloud_notes
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
+        with self._tabs_lock:
+            self._connecting.add(client.client_id)
         try:
             tab = Tab(self, client)
         except Exception:
             log.exception("cannot set up tab %s", client.client_id)
-            return
+            tab = None
         with self._tabs_lock:
-            self.tabs[client.client_id] = tab
+            self._connecting.discard(client.client_id)
+            gone = client.client_id in self._gone_while_connecting
+            self._gone_while_connecting.discard(client.client_id)
+            if tab is not None and not gone:
+                self.tabs[client.client_id] = tab
+        if tab is None:
+            return
+        if gone:
+            tab.close()
+            log.info("tab %s closed while it was being set up", client.client_id)
+            return
         log.info("tab %s connected (%d open); recording %s", client.client_id, len(self.tabs), tab.recording.path)
         try:
             tab.start(self.initial)
@@ -135,6 +164,8 @@ class GhostVizApp:
     def _on_disconnect(self, client: viser.ClientHandle) -> None:
         with self._tabs_lock:
             tab = self.tabs.pop(client.client_id, None)
+            if tab is None and client.client_id in self._connecting:
+                self._gone_while_connecting.add(client.client_id)
         if tab is not None:
             tab.close()
             log.info("tab %s closed (%d open)", client.client_id, len(self.tabs))
@@ -147,6 +178,7 @@ class GhostVizApp:
             tab.close()
         self.server.stop()
         self.queue.close()
+        self.decode_queue.close()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -157,6 +189,11 @@ def build_parser() -> argparse.ArgumentParser:
     add_depth_model_arguments(parser, default=DEFAULT_DEPTH)
     parser.add_argument("--data", default=None, help="a dataset folder to pick frames from (any layout open_dataset reads)")
     parser.add_argument("--session-dir", default="ghost-viz-sessions", help="where each tab's .rrd recording goes")
+    parser.add_argument("--max-recording-mb", type=float, default=MAX_RECORDING_BYTES / 2**20,
+                        help="a tab's recording stops growing at this size (default: %(default).0f)")
+    parser.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
+                        help="a web origin (scheme://host:port) whose pages may open the app's websocket, besides "
+                             "the app's own address; repeat for more (e.g. an ssh tunnel on another local port)")
     return parser
 
 
@@ -176,7 +213,8 @@ def main(argv: list[str] | None = None) -> int:
               f"Pass --depth NAME[:ARG]; registered: {', '.join(available_depth_models())}", file=sys.stderr)
         return 2
     try:
-        app = GhostVizApp(engine, host=args.host, port=args.port, data=args.data, session_dir=args.session_dir)
+        app = GhostVizApp(engine, host=args.host, port=args.port, data=args.data, session_dir=args.session_dir,
+                          allow_origins=tuple(args.allow_origin), max_recording_bytes=int(args.max_recording_mb * 2**20))
     except (FileNotFoundError, ValueError) as error:
         print(f"ghost-viz: {error}", file=sys.stderr)
         return 2

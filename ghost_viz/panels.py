@@ -15,6 +15,7 @@ import viser
 
 from ghost.visualize import FIG1_CAPTIONS, colormap, layer_images
 
+from ghost_viz.scene import MAX_CLOUD_POINTS
 from ghost_viz.state import CLOUD_TITLES, CLOUDS, RunResult, ViewSettings
 
 GUI_IMAGE_WIDTH = 320  # layer thumbnails are sent at this width; the figure export uses full size
@@ -56,6 +57,7 @@ class ViewPanel:
     mask_only: viser.GuiCheckboxHandle
     min_confidence: viser.GuiSliderHandle
     spacing: viser.GuiSliderHandle
+    shown_points: viser.GuiSliderHandle
     show: dict[str, viser.GuiCheckboxHandle]
     frustums: viser.GuiCheckboxHandle
     reset_view: viser.GuiButtonHandle
@@ -127,6 +129,9 @@ def make_panels(gui: viser.GuiApi, *, frames: list[str], view: ViewSettings, fov
         min_confidence = gui.add_slider("Drop least confident (%)", min=0.0, max=95.0, step=5.0,
                                         initial_value=view.min_confidence)
         spacing = gui.add_slider("Distance between clouds (m)", min=0.0, max=3.0, step=0.05, initial_value=view.spacing)
+        shown_points = gui.add_slider("Points shown per cloud (k)", min=10, max=MAX_CLOUD_POINTS // 1000, step=10,
+                                      initial_value=view.shown_points // 1000,
+                                      hint="What the browser draws; exports keep every pixel")
         show = {name: gui.add_checkbox(f"Show {CLOUD_TITLES[name]}", view.show[name]) for name in CLOUDS}
         frustums = gui.add_checkbox("Camera frustums", view.frustums)
         reset_view = gui.add_button("Reset view", icon=viser.Icon.FOCUS_CENTERED)
@@ -151,7 +156,7 @@ def make_panels(gui: viser.GuiApi, *, frames: list[str], view: ViewSettings, fov
     return Panels(
         input=InputPanel(photo, mask, depth, intrinsics_file, frame, load_frame, intrinsics, fov, run, progress, status),
         layers=LayerPanel(images, scale),
-        view=ViewPanel(point_size, color_by, mask_only, min_confidence, spacing, show, frustums, reset_view, note),
+        view=ViewPanel(point_size, color_by, mask_only, min_confidence, spacing, shown_points, show, frustums, reset_view, note),
         debug=DebugPanel(gt_mask, gt_normals, drop_transdecomp, drop_dafnet, summary),
         metrics=metrics,
         export=ExportPanel(figure, cloud_format, clouds, layers, recording),

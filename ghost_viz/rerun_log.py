@@ -2,20 +2,30 @@
 
 Per run (timeline ``run``): the input and every layer as images; for each of the raw, GHOST and
 ground-truth clouds a camera (``world/<cloud>/camera``: a Pinhole with the run's one K, in the OpenCV
-RDF frame) holding its image and its depth as a DepthImage, plus the back-projected points; the
+RDF frame) holding its image and its full-resolution depth as a DepthImage (uint16 millimetres, which
+rerun back-projects itself), plus the back-projected points thinned to ``RECORDING_POINTS``; the
 metrics as scalars and as a markdown table. The default blueprint puts the 3D views side by side above
-the layer strip.
+the layer strip. A 640x480 run adds about 3 MB.
 
-The file sink is flushed after every run: the file on disk is a valid recording even when the server
-is killed afterwards (rerun writes its footer only on a clean close, and reads files without one).
+A tab's recording stops growing at ``MAX_RECORDING_BYTES``; the tab says so once (``log_run``
+returns False from then on), and reloading the tab starts a new one.
+
+The file sink is flushed after every run, so the data before a crash is on disk, but rerun writes the
+footer that ``rerun rrd verify`` requires only on a clean close. Each open recording therefore has a
+``.open`` marker beside it, removed on close; ``repair_recordings`` (run when the app starts) rewrites
+every recording whose marker survived a crash with ``rerun rrd merge``, which adds the footer.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import subprocess
+import sys
 import time
 from pathlib import Path
+
+import numpy as np
 
 import rerun as rr
 import rerun.blueprint as rrb
@@ -27,6 +37,10 @@ from ghost_viz.scene import Cloud
 from ghost_viz.state import CLOUD_TITLES, CLOUDS, RunResult
 
 log = logging.getLogger(__name__)
+
+RECORDING_POINTS = 20_000  # per cloud; the DepthImage beside it keeps every pixel
+MAX_RECORDING_BYTES = 256 * 2**20  # per tab: about 80 runs of a 640x480 photo
+OPEN_SUFFIX = ".open"
 
 LAYER_TITLES = {
     "rgb": "RGB", "mask": "Mask", "alpha": "Alpha", "foreground": "Foreground x Alpha", "normal": "Normals",
@@ -59,20 +73,29 @@ def recording_path(session_dir: str | Path, tab_id: int, *, now: float | None = 
 class TabRecording:
     """A rerun RecordingStream with a file sink of its own (one per tab, never the global stream)."""
 
-    def __init__(self, path: str | Path, *, tab_id: int) -> None:
+    def __init__(self, path: str | Path, *, tab_id: int, max_bytes: int = MAX_RECORDING_BYTES) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.marker = open_marker(self.path)
+        self.marker.touch()
         self.stream = rr.RecordingStream("ghost-viz", recording_id=f"{self.path.stem}")
         self.stream.save(self.path, default_blueprint=blueprint())
         self.stream.log("world", rr.ViewCoordinates.RDF, static=True)
         self.stream.flush()
         self.tab_id = tab_id
+        self.max_bytes = max_bytes
         self.closed = False
 
-    def log_run(self, result: RunResult, clouds: dict[str, Cloud]) -> None:
-        """Log one run (see the module docstring) and flush it to disk."""
+    @property
+    def full(self) -> bool:
+        return self.path.is_file() and self.path.stat().st_size >= self.max_bytes
+
+    def log_run(self, result: RunResult, clouds: dict[str, Cloud]) -> bool:
+        """Log one run (see the module docstring) and flush it to disk; False when the cap stopped it."""
         if self.closed:
-            return
+            return True
+        if self.full:
+            return False
         rec = self.stream
         rec.set_time("run", sequence=result.index)
         layers = result.layers
@@ -93,14 +116,18 @@ class TabRecording:
             rec.log(f"world/{name}/camera", rr.Pinhole(image_from_camera=result.K, width=w, height=h,
                                                        camera_xyz=rr.ViewCoordinates.RDF))
             rec.log(f"world/{name}/camera/image", rr.Image(to_uint8(images[name])).compress(jpeg_quality=85))
-            rec.log(f"world/{name}/camera/depth", rr.DepthImage(depths[name], meter=1.0))
+            millimetres = np.clip(np.nan_to_num(depths[name], nan=0.0, posinf=0.0) * 1000.0, 0, 65535)
+            rec.log(f"world/{name}/camera/depth", rr.DepthImage(millimetres.round().astype(np.uint16), meter=1000.0))
             cloud = clouds.get(name)
             if cloud is not None:
-                rec.log(f"world/{name}/points", rr.Points3D(cloud.points, colors=cloud.rgb, radii=rr.Radius.ui_points(1.5)))
+                step = max(1, math.ceil(len(cloud.points) / RECORDING_POINTS))
+                rec.log(f"world/{name}/points", rr.Points3D(cloud.points[::step], colors=cloud.rgb[::step],
+                                                            radii=rr.Radius.ui_points(1.5)))
         for key, values in _scalar_metrics(result).items():
             rec.log(f"metrics/{key}", rr.Scalars(values))
         rec.log("metrics/table", rr.TextDocument(metrics_markdown(result), media_type=rr.MediaType.MARKDOWN))
         rec.flush()
+        return True
 
     def close(self) -> None:
         if self.closed:
@@ -109,8 +136,57 @@ class TabRecording:
         try:
             self.stream.flush()
             self.stream.disconnect()  # ends the file sink (writes the footer)
+            self.marker.unlink(missing_ok=True)
         except Exception:  # closing a tab must never raise
             log.exception("closing %s failed", self.path)
+
+
+    def snapshot(self, folder: Path, *, timeout: float = 300.0) -> Path:
+        """A copy of the recording so far, with its footer (``rerun rrd merge``), written in ``folder``."""
+        self.stream.flush()
+        copy = folder / self.path.name
+        run = _merge(self.path, copy, timeout)
+        if run.returncode != 0 or not copy.is_file():
+            raise RuntimeError(f"rerun rrd merge could not copy {self.path.name}: {run.stderr.strip()[-300:]}")
+        return copy
+
+
+def open_marker(path: Path) -> Path:
+    return path.with_name(path.name + OPEN_SUFFIX)
+
+
+def _merge(source: Path, target: Path, timeout: float) -> subprocess.CompletedProcess:
+    """``rerun rrd merge`` (the CLI that rerun-sdk installs): rewrites a recording, footer included."""
+    command = [sys.executable, "-m", "rerun", "rrd", "merge", str(source), "-o", str(target)]
+    return subprocess.run(command, capture_output=True, text=True, timeout=timeout)
+
+
+def repair_recordings(session_dir: str | Path, *, timeout: float = 120.0) -> list[Path]:
+    """Give every recording left open by a crash its footer (``rerun rrd merge``); returns those repaired.
+
+    A recording that cannot be repaired is left as it is, with its marker, and logged.
+    """
+    repaired = []
+    for marker in sorted(Path(session_dir).glob(f"*.rrd{OPEN_SUFFIX}")):
+        path = marker.with_name(marker.name[: -len(OPEN_SUFFIX)])
+        if not path.is_file():
+            marker.unlink()
+            continue
+        fixed = path.with_name(path.name + ".repaired")
+        try:
+            run = _merge(path, fixed, timeout)
+        except (OSError, subprocess.TimeoutExpired) as error:
+            log.warning("cannot repair %s: %s", path, error)
+            continue
+        if run.returncode != 0 or not fixed.is_file():
+            log.warning("cannot repair %s: %s", path, run.stderr.strip()[-500:])
+            fixed.unlink(missing_ok=True)
+            continue
+        fixed.replace(path)
+        marker.unlink()
+        repaired.append(path)
+        log.info("repaired %s, left open by a crash", path)
+    return repaired
 
 
 def _scalar_metrics(result: RunResult) -> dict[str, float]:

@@ -3,9 +3,10 @@
 ``build_clouds`` back-projects each depth map once per run (raw, GHOST and, where there is one, the
 ground truth, all with the run's single K) onto a strided pixel grid that keeps at most
 ``MAX_CLOUD_POINTS`` points. ``style_cloud`` then applies the 3D panel's settings (colour, mask-only,
-confidence) without touching the geometry, so moving a slider costs no back-projection, and
-``draw_clouds`` puts the result in the scene, side by side along x, each with its camera frustum drawn
-with the true vertical field of view and textured by the image its depth came from.
+confidence, and the display budget of ``shown_points`` per cloud) without touching the geometry, so
+moving a slider costs no back-projection, and ``draw_clouds`` puts the result in the scene, side by
+side along x, each with its camera frustum drawn with the true vertical field of view and textured by
+the image its depth came from.
 
 The scene's frame is the OpenCV camera frame (x right, y down, z forward), with "up" set to -y.
 """
@@ -127,7 +128,10 @@ def style_cloud(cloud: Cloud, view: ViewSettings, *, error_max: float) -> tuple[
         colours = np.where(cloud.mask[:, None], MASK_COLOUR, np.repeat(grey, 3, axis=1))
     else:
         colours = cloud.rgb
-    return cloud.points[keep], np.ascontiguousarray(colours[keep], np.uint8)
+    index = np.flatnonzero(keep)
+    if len(index) > view.shown_points:  # evenly spaced over the grid: the cloud thins, it is not cropped
+        index = index[np.linspace(0, len(index) - 1, max(view.shown_points, 1)).round().astype(np.int64)]
+    return cloud.points[index], np.ascontiguousarray(colours[index], np.uint8)
 
 
 def vertical_fov(K: np.ndarray, height: int) -> float:

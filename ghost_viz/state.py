@@ -79,6 +79,9 @@ class ViewSettings:
     mask_only: bool = False
     min_confidence: float = 0.0  # percentile of points dropped by confidence, 0..100
     spacing: float = 0.6  # metres between the clouds' cameras
+    # What the browser is sent per cloud: 80 k points are 1.2 MB, drawn in a second by a software
+    # renderer; exports and recordings do not depend on it.
+    shown_points: int = 80_000
     show: dict[str, bool] = field(default_factory=lambda: dict.fromkeys(CLOUDS, True))
     frustums: bool = True
 

@@ -13,22 +13,22 @@ import functools
 import json
 import logging
 import math
+import tempfile
 import threading
 import time
+from pathlib import Path
 from concurrent.futures import CancelledError
 from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 import viser
-from viser import _messages
 
 from ghost import geometry
 from ghost.data import Sample
 
-from ghost_viz import export
+from ghost_viz import download, export
 from ghost_viz.engine import STAGE_LABELS
 from ghost_viz.inputs import (
-    MAX_UPLOAD_BYTES,
     UploadError,
     decode_depth,
     decode_image,
@@ -36,11 +36,13 @@ from ghost_viz.inputs import (
     fit_for_models,
     match_size,
     parse_intrinsics,
+    validate_intrinsics,
 )
 from ghost_viz.panels import Panels, gui_pictures, make_panels, metrics_markdown
 from ghost_viz.rerun_log import TabRecording, recording_path
 from ghost_viz.scene import Cloud, auto_spacing, build_clouds, draw_clouds, scene_centre
 from ghost_viz.state import CLOUD_TITLES, CLOUDS, RunOptions, RunResult, TabState
+from ghost_viz.uploads import UploadLimits
 from ghost_viz.worker import QueueFull
 
 if TYPE_CHECKING:
@@ -65,7 +67,8 @@ class Tab:
         self.state = TabState(client.client_id)
         self.panels: Panels = make_panels(client.gui, frames=app.frame_names, view=self.state.view,
                                           fov_deg=self.state.options.fov_deg)
-        self.recording = TabRecording(recording_path(app.session_dir, client.client_id), tab_id=client.client_id)
+        self.recording = TabRecording(recording_path(app.session_dir, client.client_id), tab_id=client.client_id,
+                                      max_bytes=app.max_recording_bytes)
         self.clouds: dict[str, Cloud] = {}
         self.frames: dict[str, Any] = {}
         self.last_timing: dict[str, float] = {}  # the latest upload-to-clouds latency, split by stage
@@ -74,6 +77,7 @@ class Tab:
         self._draw_lock = threading.Lock()  # the scene nodes
         self._panel_lock = threading.Lock()  # the GUI panels and the recording
         self._redraw_wanted = False
+        self._told_recording_full = False
         self._camera_set = False  # the view is aimed at the clouds once the browser reports its camera
         self._auto_spacing = True  # until the user moves the distance slider
         # The OpenCV camera frame has y down; "up" is set on the camera only (see reset_camera), since a
@@ -81,7 +85,7 @@ class Tab:
         if hasattr(client.camera, "on_update"):
             client.camera.on_update(self._on_camera)
         self._wire()
-        self._watch_upload_sizes()
+        self.upload_limits = UploadLimits.watch(client, lambda title, body: self.notify(title, body, color="red"))
 
     # --- plumbing ------------------------------------------------------------------------------
 
@@ -111,27 +115,6 @@ class Tab:
         except Exception:  # the tab closed while we were talking to it
             log.debug("notification to a closed tab dropped", exc_info=True)
 
-    def _watch_upload_sizes(self) -> None:
-        """Refuse an upload by its declared size before its parts are buffered (viser has no limit).
-
-        This reaches into viser's upload bookkeeping; if a viser release renames it, uploads are still
-        capped after they arrive (``inputs.check_size``).
-        """
-        connection = getattr(self.client, "_websock_connection", None)
-        if connection is None:
-            return
-
-        def check(client_id: int, message: _messages.FileTransferStartUpload) -> None:
-            if message.size_bytes <= MAX_UPLOAD_BYTES:
-                return
-            uploads = getattr(self.client.gui, "_current_file_upload_states", None)
-            if isinstance(uploads, dict):
-                uploads.pop(message.transfer_uuid, None)
-            self.notify("Upload rejected", f"{export.safe_stem(message.filename)} is {message.size_bytes / 2**20:.0f} MB; "
-                        f"the limit is {MAX_UPLOAD_BYTES / 2**20:.0f} MB", color="red")
-
-        connection.register_handler(_messages.FileTransferStartUpload, check)
-
     def _wire(self) -> None:
         p, g = self.panels, self._guarded
         p.input.photo.on_upload(g(self.on_photo))
@@ -145,7 +128,7 @@ class Tab:
                        p.debug.drop_dafnet):
             handle.on_update(g(self.on_options))
         for handle in (p.view.point_size, p.view.color_by, p.view.mask_only, p.view.min_confidence, p.view.spacing,
-                       p.view.frustums, *p.view.show.values()):
+                       p.view.shown_points, p.view.frustums, *p.view.show.values()):
             handle.on_update(g(self.on_view))
         p.view.reset_view.on_click(g(lambda _: self.reset_camera()))
         p.export.figure.on_click(g(self.on_export_figure))
@@ -167,13 +150,29 @@ class Tab:
             raise UploadError(f"{export.safe_stem(upload.name, 'the upload')} is empty")
         return upload.name, upload.content
 
+    def _decode(self, what: str, decode: Callable[[], Any]) -> Any:
+        """Run ``decode`` on the app's decode queue (one decode at a time, whoever sent it), telling the tab its place."""
+        note = self.client.add_notification("Reading", f"{what}…", loading=True, with_close_button=False)
+
+        def on_position(ahead: int) -> None:
+            if ahead > 0:
+                note.title, note.body = "Waiting to read", f"{ahead} upload{'s' if ahead > 1 else ''} from other tabs ahead of yours."
+            else:
+                note.title, note.body = "Reading", f"{what}…"
+
+        try:
+            return self.app.decode_queue.submit(decode, owner=self, on_position=on_position).result()
+        finally:
+            note.remove()
+
     def on_photo(self, event: viser.GuiEvent) -> None:
         t0 = time.perf_counter()
         name, content = self._take(self.panels.input.photo)
-        rgb, notes = decode_image(content, export.safe_stem(name, "upload"))
+        stem = export.safe_stem(name, "upload")
+        photo = self._decode(stem, lambda: decode_image(content, stem))
         decoded = time.perf_counter() - t0
-        sample, shrunk = fit_for_models(Sample(name=export.safe_stem(name, "upload"), rgb=rgb))
-        self.state.set_input(sample, source="upload", notes=notes + shrunk, original_size=rgb.shape[:2])
+        self.state.set_input(Sample(name=stem, rgb=photo.rgb), source="upload", notes=photo.notes,
+                             original_size=photo.original_size)
         self.request_run(t0=t0, extra={"decode": decoded})
 
     def _with_current(self, what: str) -> tuple[Sample, tuple[int, int]]:
@@ -190,24 +189,27 @@ class Tab:
     def on_mask(self, event: viser.GuiEvent) -> None:
         name, content = self._take(self.panels.input.mask)
         sample, original = self._with_current("mask")
-        mask = match_size(decode_mask(content, export.safe_stem(name, "mask")), sample.size, "mask", original)
+        stem = export.safe_stem(name, "mask")
+        mask = self._decode(stem, lambda: match_size(decode_mask(content, stem), sample.size, "mask", original))
         self._replace_input(mask=mask)
 
     def on_depth(self, event: viser.GuiEvent) -> None:
         name, content = self._take(self.panels.input.depth)
         sample, original = self._with_current("depth map")
-        depth = match_size(decode_depth(content, export.safe_stem(name, "depth")), sample.size, "depth map", original)
+        stem = export.safe_stem(name, "depth")
+        depth = self._decode(stem, lambda: match_size(decode_depth(content, stem), sample.size, "depth map", original))
         self._replace_input(depth=depth)
 
     def on_intrinsics(self, event: viser.GuiEvent) -> None:
         name, content = self._take(self.panels.input.intrinsics_file)
         sample, original = self._with_current("intrinsics")
-        K, size = parse_intrinsics(content, export.safe_stem(name, "intrinsics"))
+        stem = export.safe_stem(name, "intrinsics")
+        K, size = parse_intrinsics(content, stem)
         h, w = sample.size
         base = size or original  # without a size in the file, K belongs to the photo as uploaded
         if tuple(base) != (h, w):
             K = geometry.scale_intrinsics(K, w / base[1], h / base[0])
-        self._replace_input(K=K)
+        self._replace_input(K=validate_intrinsics(K, (h, w), stem))
 
     def on_frame(self, event: viser.GuiEvent) -> None:
         name = self.panels.input.frame.value
@@ -286,14 +288,24 @@ class Tab:
             return None
         except Exception as error:  # noqa: BLE001 - the tab reports it and keeps its last good run
             log.exception("tab %s: run failed", self.state.tab_id)
-            note.title, note.body, note.loading, note.color = "Run failed", f"{type(error).__name__}: {error}", False, "red"
-            note.with_close_button = True
+            self._fail(note, f"{type(error).__name__}: {error}")
             return None
         timings = dict(extra or {})
         if started[0]:
             timings["queue"] = max(0.0, started[0] - t0 - sum(timings.values()))
-        self.show(result, note=note, t0=t0, timings=timings)
+        try:
+            self.show(result, note=note, t0=t0, timings=timings)
+        except Exception as error:  # noqa: BLE001 - drawing failed: the spinner and the bar end, the tab goes on
+            log.exception("tab %s: showing run %d failed", self.state.tab_id, result.index)
+            self._fail(note, f"{type(error).__name__}: {error}")
+            return None
         return result
+
+    def _fail(self, note: Any, message: str) -> None:
+        """End a run's notification and progress bar on an error, one line in the tab."""
+        note.title, note.body, note.loading, note.color = "Run failed", message.splitlines()[0][:300], False, "red"
+        note.with_close_button = True
+        self.panels.input.progress.value = 0.0
 
     def show(self, result: RunResult, *, note: Any = None, t0: float | None = None, timings: dict[str, float] | None = None,
              clouds: dict[str, Cloud] | None = None) -> None:
@@ -330,7 +342,11 @@ class Tab:
                     self.panels.view.spacing.value = min(self.state.view.spacing, self.panels.view.spacing.max)
                 timings["panels"] = time.perf_counter() - start
             start = time.perf_counter()
-            self.recording.log_run(result, clouds)
+            if not self.recording.log_run(result, clouds) and not self._told_recording_full:
+                self._told_recording_full = True
+                self.notify("Recording full", f"{self.recording.path.name} reached {self.recording.max_bytes / 2**20:.0f} MB: "
+                            "later runs are not recorded. Export it, then reload the tab to start a new one.",
+                            color="yellow", seconds=None)
             timings["rerun"] = time.perf_counter() - start
         if total is not None:
             self.last_timing = {"to_clouds": total, **timings}
@@ -390,6 +406,7 @@ class Tab:
         if not self._auto_spacing:
             v.spacing = float(p.spacing.value)
         v.frustums = bool(p.frustums.value)
+        v.shown_points = int(np.clip(p.shown_points.value, 1, 1000)) * 1000
         v.show = {name: bool(box.value) for name, box in p.show.items()}
         if v == before:
             return  # our own slider update, or no change
@@ -479,8 +496,12 @@ class Tab:
         self._send(f"ghost-{export.safe_stem(result.sample.name)}-layers.npz", export.layers_npz(result))
 
     def on_export_recording(self, event: viser.GuiEvent) -> None:
-        self.recording.stream.flush()
-        self._send(self.recording.path.name, self.recording.path.read_bytes())
+        """The recording so far, footer included, streamed from disk (never whole in memory)."""
+        with tempfile.TemporaryDirectory(prefix="ghost-viz-") as folder:
+            with self._panel_lock:  # no run is logged while the copy is made
+                copy = self.recording.snapshot(Path(folder))
+            size = download.send_file(self.client, copy, copy.name)
+        self.notify("Download ready", f"{copy.name} ({size / 2**20:.1f} MB)", seconds=5)
 
     # --- lifecycle -----------------------------------------------------------------------------
 
@@ -500,6 +521,7 @@ class Tab:
         """The tab closed: cancel its waiting run, close its recording, drop its arrays."""
         self.state.free()
         self.app.queue.cancel_owner(self)
+        self.app.decode_queue.cancel_owner(self)
         self.recording.close()
         self.clouds, self.frames = {}, {}
         with self.shown:

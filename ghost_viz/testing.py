@@ -129,3 +129,128 @@ def wait_http(url: str, timeout: float = 15.0) -> None:
             if time.time() > deadline:
                 raise TimeoutError(f"{url} never answered") from error
             time.sleep(0.1)
+
+
+class WireClient:
+    """A client that speaks viser's websocket protocol with no browser, as a script or an attacker would.
+
+    It sends viser's own message classes (msgpack) and decodes what the server sends (zstd-compressed
+    msgpack windows; binary array buffers are left undecoded). ``messages`` holds every message received.
+    """
+
+    def __init__(self, port: int, *, origin: str | None = None, host: str | None = None, timeout: float = 15.0) -> None:
+        """Connect to 127.0.0.1:port; ``host`` is the Host header sent (a DNS-rebinding page's name)."""
+        import socket
+        import threading
+
+        import viser
+        from websockets.sync.client import connect
+
+        self.messages: list[dict] = []
+        self._changed = threading.Condition()
+        sock = socket.create_connection(("127.0.0.1", port), timeout=timeout)
+        self.ws = connect(f"ws://{host or f'127.0.0.1:{port}'}/", sock=sock, subprotocols=[f"viser-v{viser.__version__}"],
+                          origin=origin, open_timeout=timeout, max_size=None, compression=None)
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        import msgspec
+        import zstandard
+        from websockets.exceptions import ConnectionClosed
+
+        zstd = zstandard.ZstdDecompressor()
+        try:
+            for raw in self.ws:
+                size, compressed = int.from_bytes(raw[:8], "little"), int.from_bytes(raw[8:16], "little")
+                window = msgspec.msgpack.decode(zstd.decompress(raw[16 : 16 + compressed], max_output_size=size))
+                with self._changed:
+                    self.messages.extend(window["messages"])
+                    self._changed.notify_all()
+        except (ConnectionClosed, OSError):
+            pass
+
+    def send(self, message: Any) -> None:
+        import msgspec
+
+        self.ws.send(msgspec.msgpack.encode(message.as_serializable_dict()))
+
+    def send_camera(self) -> None:
+        """The message after which viser counts the client as connected (and the app opens its tab)."""
+        from viser import _messages
+
+        self.send(_messages.ViewerCameraMessage(
+            wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.0, 0.0, -1.0), fov=1.0, near=0.01, far=100.0, image_height=480,
+            image_width=640, look_at=(0.0, 0.0, 0.0), up_direction=(0.0, -1.0, 0.0)))
+
+    def wait_for(self, predicate, timeout: float = 30.0, start: int = 0) -> dict:
+        """The first message from index ``start`` on for which ``predicate(message)`` holds."""
+        deadline = time.monotonic() + timeout
+        with self._changed:
+            while True:
+                for message in self.messages[start:]:
+                    if predicate(message):
+                        return message
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise TimeoutError(f"no such message in {timeout:.0f} s ({len(self.messages)} received)")
+                self._changed.wait(left)
+
+    def upload_button(self, label: str, timeout: float = 60.0) -> str:
+        """The uuid of the upload button labelled ``label`` (waits for the tab to be built)."""
+        message = self.wait_for(lambda m: m.get("type") == "GuiUploadButtonMessage" and m["props"]["label"] == label,
+                                timeout)
+        return message["uuid"]
+
+    def click(self, label: str, timeout: float = 60.0) -> None:
+        """Press the button labelled ``label``, as the browser does (its value set to True)."""
+        from viser import _messages
+
+        button = self.wait_for(lambda m: m.get("type") == "GuiButtonMessage" and m["props"]["label"] == label, timeout)
+        self.send(_messages.GuiUpdateMessage(uuid=button["uuid"], updates={"value": True}))
+
+    def download(self, start: int = 0, timeout: float = 120.0) -> tuple[str, bytes]:
+        """(filename, bytes) of the first download the server sends from message ``start`` on."""
+        head = self.wait_for(lambda m: m.get("type") == "FileTransferStartDownload", timeout, start)
+        transfer, count = head["transfer_uuid"], head["part_count"]
+        deadline = time.monotonic() + timeout
+        while True:
+            with self._changed:
+                parts = {m["part_index"]: m["content"] for m in self.messages[start:]
+                         if m.get("type") == "FileTransferPart" and m["transfer_uuid"] == transfer}
+                if len(parts) == count:
+                    return head["filename"], b"".join(parts[i] for i in range(count))
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"{len(parts)} of {count} parts of {head['filename']} arrived")
+                self._changed.wait(1.0)
+
+    def notification(self, title_start: str, timeout: float = 60.0, start: int = 0) -> dict:
+        """The props of the first notification shown or updated with a title starting ``title_start``."""
+        kinds = ("NotificationShowMessage", "NotificationUpdateMessage")
+        message = self.wait_for(lambda m: m.get("type") in kinds and m["props"]["title"].startswith(title_start),
+                                timeout, start)
+        return message["props"]
+
+    def upload(self, button: str, filename: str, data: bytes, *, declared: int | None = None,
+               part_bytes: int = 512 * 1024, parts: list[bytes] | None = None) -> str:
+        """Upload ``data`` in parts the way viser's browser client does; returns the transfer's uuid.
+
+        ``declared`` (the size announced) and ``parts`` (what is actually sent) let a test lie about both.
+        """
+        import uuid
+
+        from viser import _messages
+
+        parts = parts if parts is not None else [data[i : i + part_bytes] for i in range(0, len(data), part_bytes)]
+        transfer = uuid.uuid4().hex
+        self.send(_messages.FileTransferStartUpload(
+            source_component_uuid=button, transfer_uuid=transfer, filename=filename, mime_type="image/png",
+            part_count=len(parts), size_bytes=len(data) if declared is None else declared))
+        for index, part in enumerate(parts):
+            self.send(_messages.FileTransferPart(source_component_uuid=button, transfer_uuid=transfer,
+                                                 part_index=index, content=part))
+        return transfer
+
+    def close(self) -> None:
+        self.ws.close()
+        self._reader.join(5)

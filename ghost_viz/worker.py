@@ -1,8 +1,9 @@
-"""ModelQueue: the one thread that runs model calls, first come first served, for every tab.
+"""ModelQueue: one worker thread that runs jobs first come first served, for every tab.
 
 The GHOST pipeline and the depth models are not thread-safe, and two runs at once on two cores would
 only slow each other down; viser, however, runs callbacks on a pool of 32 threads. Every job that
-touches a model therefore goes through this queue. A job's owner (its tab) is told its place while it
+touches a model therefore goes through the app's model queue, and every upload decode through its
+decode queue (so concurrent uploads hold one decode's memory, not one each). A job's owner (its tab) is told its place while it
 waits, and a closed tab's waiting jobs are cancelled.
 """
 

@@ -30,7 +30,7 @@ def _rgb8(h: int = 24, w: int = 32) -> np.ndarray:
 @pytest.mark.parametrize("fmt", ["PNG", "JPEG", "WEBP"])
 def test_photo_formats_decode_to_unit_rgb(fmt):
     data = _pil_bytes(Image.fromarray(_rgb8()), fmt, **({"quality": 95} if fmt != "PNG" else {}))
-    rgb, notes = inputs.decode_image(data, f"x.{fmt.lower()}")
+    rgb, _, notes = inputs.decode_image(data, f"x.{fmt.lower()}")
     assert rgb.shape == (24, 32, 3) and rgb.dtype == np.float32
     assert 0.0 <= rgb.min() and rgb.max() <= 1.0
     if fmt == "PNG":
@@ -38,11 +38,11 @@ def test_photo_formats_decode_to_unit_rgb(fmt):
 
 
 def test_sixteen_bit_png_is_not_clipped_to_eight_bits():
-    value = np.full((4, 5, 3), 40000, np.uint16)
+    value = np.full((16, 20, 3), 40000, np.uint16)
     value[..., 0] = 65535
     ok, png = cv2.imencode(".png", value[..., ::-1])
     assert ok
-    rgb, _ = inputs.decode_image(png.tobytes(), "deep.png")
+    rgb = inputs.decode_image(png.tobytes(), "deep.png").rgb
     np.testing.assert_allclose(rgb[0, 0], [1.0, 40000 / 65535, 40000 / 65535], atol=1e-6)
 
 
@@ -51,7 +51,7 @@ def test_every_pixel_mode_becomes_three_channels(mode):
     base = Image.fromarray(_rgb8())
     image = base.convert(mode) if mode != "I;16" else Image.fromarray(np.full((24, 32), 30000, np.uint16))
     fmt = "JPEG" if mode == "CMYK" else "PNG"
-    rgb, _ = inputs.decode_image(_pil_bytes(image, fmt), "m.png")
+    rgb = inputs.decode_image(_pil_bytes(image, fmt), "m.png").rgb
     assert rgb.shape == (24, 32, 3) and rgb.dtype == np.float32
     assert np.isfinite(rgb).all() and rgb.min() >= 0 and rgb.max() <= 1
     if mode == "I;16":
@@ -62,19 +62,19 @@ def test_exif_orientation_is_applied_once():
     image = Image.fromarray(_rgb8(20, 40))
     exif = Image.Exif()
     exif[0x0112] = 6  # rotate 90 degrees clockwise to display
-    rgb, _ = inputs.decode_image(_pil_bytes(image, "JPEG", exif=exif), "phone.jpg")
+    rgb = inputs.decode_image(_pil_bytes(image, "JPEG", exif=exif), "phone.jpg").rgb
     assert rgb.shape == (40, 20, 3)
 
 
 def test_exr_photo_is_tone_mapped(tmp_path):
     from ghost.data.io import write_depth
 
-    path = write_depth(tmp_path / "grey.exr", np.full((6, 8), 0.5, np.float32))
-    rgb, notes = inputs.decode_image(path.read_bytes(), "grey.exr")
-    assert rgb.shape == (6, 8, 3)
+    path = write_depth(tmp_path / "grey.exr", np.full((18, 24), 0.5, np.float32))
+    rgb, _, notes = inputs.decode_image(path.read_bytes(), "grey.exr")
+    assert rgb.shape == (18, 24, 3)
     np.testing.assert_allclose(rgb, 1.055 * 0.5 ** (1 / 2.4) - 0.055, atol=1e-3)  # sRGB of linear 0.5
     assert any("sRGB" in n for n in notes)
-    assert inputs.exr_size(path.read_bytes(), "grey.exr") == (8, 6)
+    assert inputs.exr_size(path.read_bytes(), "grey.exr") == (24, 18)
 
 
 @pytest.mark.parametrize(
@@ -98,7 +98,7 @@ def test_truncated_jpeg_is_an_error_and_the_next_upload_works(cut):
     broken = data[: -1] if cut == 1 else data[: len(data) // 2]
     with pytest.raises(UploadError, match="not a readable JPEG"):
         inputs.decode_image(broken, "cut.jpg")
-    rgb, _ = inputs.decode_image(data, "whole.jpg")
+    rgb = inputs.decode_image(data, "whole.jpg").rgb
     assert rgb.shape == (64, 64, 3)
 
 
@@ -175,7 +175,8 @@ def test_intrinsics_files(text, size):
 @pytest.mark.parametrize("text", ["1 2 3", "fx: -1\nfy: 1\ncx: 0\ncy: 0", "hello"])
 def test_bad_intrinsics_are_refused(text):
     with pytest.raises(UploadError):
-        inputs.parse_intrinsics(text.encode(), "k.txt")
+        K, _ = inputs.parse_intrinsics(text.encode(), "k.txt")
+        inputs.validate_intrinsics(K, (480, 640), "k.txt")
 
 
 def test_large_photo_is_shrunk_with_its_intrinsics():

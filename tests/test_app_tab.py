@@ -125,10 +125,9 @@ def test_exports_are_downloads(tab):
     p.export.cloud_format.value = "glb"
     tab._guarded(lambda e: tab.on_export_cloud("ghost", e))(None)
     tab._guarded(tab.on_export_layers)(None)
-    tab._guarded(tab.on_export_recording)(None)
     names = [name for name, _ in tab.client.downloads]
-    assert names[:4] == ["ghost-glass-figure.png", "ghost-glass-raw.ply", "ghost-glass-ghost.glb", "ghost-glass-layers.npz"]
-    assert names[4].endswith(".rrd") and all("/" not in n for n in names)
+    assert names == ["ghost-glass-figure.png", "ghost-glass-raw.ply", "ghost-glass-ghost.glb", "ghost-glass-layers.npz"]
+    # the recording is streamed over the real websocket: tests/adversarial/test_recordings.py
     tab._guarded(lambda e: tab.on_export_cloud("gt", e))(None)
     assert "no ground-truth depth" in tab.client.notifications[-1].body
 
@@ -200,23 +199,6 @@ def test_a_failing_model_is_reported_and_the_tab_keeps_its_run(app, tab, monkeyp
     tab.panels.debug.drop_dafnet.value = False
     tab.panels.debug.drop_dafnet.value = True
     assert tab.state.result.layers.overrides == {"dafnet": "skipped"}
-
-
-def test_an_upload_that_declares_too_many_bytes_is_dropped_before_it_arrives(app):
-    from types import SimpleNamespace
-
-    from ghost_viz.inputs import MAX_UPLOAD_BYTES
-
-    handlers = []
-    client = FakeClient(app.server, client_id=950)
-    client._websock_connection = SimpleNamespace(register_handler=lambda cls, cb: handlers.append(cb))
-    tab = Tab(app, client)
-    uploads = app.server.gui._current_file_upload_states
-    uploads["t1"] = {"client_id": 950, "parts": {}}
-    handlers[0](950, SimpleNamespace(size_bytes=MAX_UPLOAD_BYTES + 1, transfer_uuid="t1", filename="../huge.png"))
-    assert "t1" not in uploads
-    assert client.notifications[-1].title == "Upload rejected" and "huge" in client.notifications[-1].body
-    tab.close()
 
 
 @pytest.mark.parametrize("path", ["/../../../../etc/passwd", "/..%2f..%2f..%2fetc%2fpasswd", "/%2e%2e/%2e%2e/etc/passwd"])

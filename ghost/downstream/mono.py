@@ -205,11 +205,15 @@ def load_mono(root: str | Path) -> tuple[MonoLite, dict]:
     return model.eval(), info
 
 
+MAX_INPUT_ASPECT = 4  # the network's input is at most input_width x 4 input_width
+
+
 class MonoLiteDepth:
     """The DepthModel adapter: ``get_depth_model("mono-lite")`` or ``"mono-lite:DIR"``.
 
-    ``predict`` resizes the image to ``input_width`` wide (keeping the aspect ratio, padding the
-    height to a multiple of 32 by replication), runs the network, rescales the canonical depth by the
+    ``predict`` resizes the image to ``input_width`` wide (keeping the aspect ratio up to
+    ``MAX_INPUT_ASPECT`` tall, squeezing a taller one, padding the height to a multiple of 32 by
+    replication), runs the network, rescales the canonical depth by the
     focal length, and resizes the depth back (bilinear) to the input's size.
     """
 
@@ -230,7 +234,7 @@ class MonoLiteDepth:
         h, w = rgb.shape[:2]
         cfg = self.model.config
         mw = cfg.input_width
-        mh = max(32, int(round(h * mw / w)))
+        mh = min(max(32, int(round(h * mw / w))), MAX_INPUT_ASPECT * mw)  # its cost must not grow with the aspect
         x = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1)[None]
         x = F.interpolate(x, size=(mh, mw), mode="area" if mw < w else "bilinear")
         pad = (-mh) % 32

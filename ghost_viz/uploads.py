@@ -1,0 +1,85 @@
+"""Upload limits enforced on the bytes a tab sends, not on the sizes it declares.
+
+viser buffers an upload's parts in memory until all of them have arrived and only then compares their
+total with the declared size; it has no limit of its own. ``UploadLimits`` watches the same messages on
+the tab's connection (its handlers run right after viser's, on the event loop) and drops a transfer, with
+its buffered parts, as soon as:
+- its declared size is over ``MAX_UPLOAD_BYTES``;
+- the bytes received so far pass its declared size or ``MAX_UPLOAD_BYTES``;
+- the tab would hold more than ``MAX_TRANSFERS`` transfers or ``MAX_BUFFERED_BYTES`` at once.
+Dropping it also tells the browser that the transfer is over (a final acknowledgement), so its
+"Uploading" spinner ends, and the tab gets a red notification that says why.
+
+This reaches into viser's upload bookkeeping (``_current_file_upload_states``); if a viser release renames
+it, the watch is not installed and uploads are still capped after they arrive (``inputs.check_size``).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from typing import Any
+
+from viser import _messages
+
+from ghost_viz.export import safe_stem
+from ghost_viz.inputs import MAX_UPLOAD_BYTES
+
+log = logging.getLogger(__name__)
+
+MAX_TRANSFERS = 4  # the input panel has four upload buttons
+MAX_BUFFERED_BYTES = 2 * MAX_UPLOAD_BYTES  # what one tab may hold in unfinished uploads at once
+
+
+class UploadLimits:
+    """Install with ``UploadLimits.watch(client, notify)``; ``notify(title, body)`` reaches the tab."""
+
+    def __init__(self, connection: Any, uploads: dict, notify: Callable[[str, str], None]) -> None:
+        self.connection, self.uploads, self.notify = connection, uploads, notify
+        self.dropped: list[str] = []  # why each dropped transfer was dropped, newest last
+
+    @classmethod
+    def watch(cls, client: Any, notify: Callable[[str, str], None]) -> UploadLimits | None:
+        connection = getattr(client, "_websock_connection", None)
+        uploads = getattr(client.gui, "_current_file_upload_states", None)
+        if connection is None or not isinstance(uploads, dict):
+            return None
+        limits = cls(connection, uploads, notify)
+        connection.register_handler(_messages.FileTransferStartUpload, limits.on_start)
+        connection.register_handler(_messages.FileTransferPart, limits.on_part)
+        return limits
+
+    def on_start(self, client_id: int, message: _messages.FileTransferStartUpload) -> None:
+        name = safe_stem(message.filename, "the upload")
+        if message.size_bytes > MAX_UPLOAD_BYTES:
+            self._drop(message.transfer_uuid, message.source_component_uuid, message.size_bytes,
+                       f"{name} is {message.size_bytes / 2**20:.0f} MB; the limit is {MAX_UPLOAD_BYTES / 2**20:.0f} MB")
+        elif len(self.uploads) > MAX_TRANSFERS:
+            self._drop(message.transfer_uuid, message.source_component_uuid, message.size_bytes,
+                       f"{name}: {MAX_TRANSFERS} uploads are already under way in this tab; wait for them")
+
+    def on_part(self, client_id: int, message: _messages.FileTransferPart) -> None:
+        state = self.uploads.get(message.transfer_uuid)
+        if state is None:
+            return
+        received, declared = state.get("transferred_bytes", 0), state.get("total_bytes", 0)
+        name = safe_stem(str(state.get("filename", "")), "the upload")
+        if received > min(declared, MAX_UPLOAD_BYTES):
+            self._drop(message.transfer_uuid, message.source_component_uuid, declared,
+                       f"{name} sent {received / 2**20:.1f} MB but declared {declared / 2**20:.1f} MB")
+            return
+        buffered = sum(s.get("transferred_bytes", 0) for s in list(self.uploads.values()))
+        if buffered > MAX_BUFFERED_BYTES:
+            self._drop(message.transfer_uuid, message.source_component_uuid, declared,
+                       f"{name}: this tab's unfinished uploads hold {buffered / 2**20:.0f} MB; "
+                       f"the limit is {MAX_BUFFERED_BYTES / 2**20:.0f} MB")
+
+    def _drop(self, transfer_uuid: str, component_uuid: str | None, declared: int, why: str) -> None:
+        self.uploads.pop(transfer_uuid, None)
+        self.dropped.append(why)
+        log.info("upload dropped: %s", why)
+        if component_uuid is not None:  # the browser's spinner waits for transferred == total
+            self.connection.queue_message(_messages.FileTransferPartAck(
+                source_component_uuid=component_uuid, transfer_uuid=transfer_uuid,
+                transferred_bytes=declared, total_bytes=declared))
+        self.notify("Upload rejected", why)

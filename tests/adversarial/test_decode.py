@@ -1,0 +1,121 @@
+"""Classes 2 and 3: extreme aspect ratios and decode memory, attacked over the websocket of a served app.
+
+What an upload may cost is decided from its header, before any pixel is decoded (pixels, channels and
+bit depth together); what passes is shrunk in its own 8/16-bit samples; decodes run one at a time.
+"""
+
+from __future__ import annotations
+
+import io
+import struct
+import threading
+import zlib
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from .conftest import wall_clock
+
+
+def _png(array: np.ndarray) -> bytes:
+    buffer = io.BytesIO()
+    Image.fromarray(array).save(buffer, "PNG")
+    return buffer.getvalue()
+
+
+def _png_declaring(width: int, height: int, bit_depth: int, colour_type: int) -> bytes:
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return len(body).to_bytes(4, "big") + kind + body + zlib.crc32(kind + body).to_bytes(4, "big")
+
+    header = struct.pack(">II", width, height) + bytes([bit_depth, colour_type, 0, 0, 0])
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(b"\x00" * 4096))
+            + chunk(b"IEND", b""))
+
+
+def _exr_declaring(width: int, height: int, channels: int) -> bytes:
+    def attribute(name: bytes, kind: bytes, value: bytes) -> bytes:
+        return name + b"\x00" + kind + b"\x00" + struct.pack("<i", len(value)) + value
+
+    chlist = b"".join(f"C{i:02d}".encode() + b"\x00" + struct.pack("<iB3xii", 2, 0, 1, 1) for i in range(channels)) + b"\x00"
+    window = struct.pack("<4i", 0, 0, width - 1, height - 1)
+    return (b"\x76\x2f\x31\x01\x02\x00\x00\x00" + attribute(b"channels", b"chlist", chlist)
+            + attribute(b"dataWindow", b"box2i", window) + attribute(b"displayWindow", b"box2i", window) + b"\x00")
+
+
+@pytest.fixture(scope="module")
+def huge_webp() -> bytes:
+    """A 7000x7000 WEBP of a few KB: 147 MB of pixels once decoded."""
+    buffer = io.BytesIO()
+    Image.new("RGB", (7000, 7000), (90, 120, 150)).save(buffer, "WEBP", quality=10, method=0)
+    return buffer.getvalue()
+
+
+@pytest.mark.parametrize("width, height", [(20, 8000), (8000, 20), (3, 1280), (1000, 120)])
+def test_strips_are_refused_with_the_reason_and_the_app_goes_on(served, width, height):
+    with wall_clock(60):
+        tab = served.tab()
+        try:
+            photo = tab.upload_button("Upload photo")
+            tab.upload(photo, "strip.png", _png(np.full((height, width, 3), 128, np.uint8)))
+            refused = tab.notification("Upload rejected", timeout=20)
+            assert f"{width}x{height}" in refused["body"] and ("4:1" in refused["body"] or "px" in refused["body"])
+            start = len(tab.messages)
+            tab.upload(photo, "fine.png", _png(np.full((120, 160, 3), 128, np.uint8)))
+            assert tab.notification("Done", timeout=40, start=start)
+        finally:
+            tab.close()
+
+
+@pytest.mark.parametrize("name, data, why", [
+    ("deep.png", _png_declaring(7000, 7000, 16, 6), "would decode to"),  # 16-bit RGBA: 374 MB
+    ("channels.exr", _exr_declaring(4000, 4000, 16), "would decode to"),  # 16 float channels: 977 MB
+    ("wide.png", _png_declaring(100_000, 100_000, 8, 2), "MP"),
+])  # fmt: skip
+def test_what_a_header_declares_beyond_the_caps_costs_nothing(served, name, data, why):
+    with wall_clock(30):
+        tab = served.tab()
+        try:
+            served.reset_peak()
+            before = served.rss_mb()
+            tab.upload(tab.upload_button("Upload photo"), name, data)
+            assert why in tab.notification("Upload rejected", timeout=20)["body"]
+            assert served.peak_mb() - before < 50
+        finally:
+            tab.close()
+
+
+def test_a_huge_photo_is_shrunk_before_it_becomes_float(served, huge_webp):
+    with wall_clock(120):
+        tab = served.tab()
+        try:
+            served.reset_peak()
+            before = served.rss_mb()
+            tab.upload(tab.upload_button("Upload photo"), "huge.webp", huge_webp)
+            assert tab.notification("Done", timeout=100)
+            # the decode holds 147 MB of uint8 and OpenCV's buffer (about 300 MB), the run at 1280x1280 about
+            # 120 MB; one float32 copy at 7000x7000 would be 588 MB more (this upload cost 1.5 GB before)
+            assert served.peak_mb() - before < 500, served.peak_mb() - before
+        finally:
+            tab.close()
+
+
+def test_concurrent_huge_uploads_hold_one_decode_at_a_time(served, huge_webp):
+    with wall_clock(240):
+        tabs = [served.tab() for _ in range(3)]
+        try:
+            served.reset_peak()
+            before = served.rss_mb()
+            buttons = [tab.upload_button("Upload photo") for tab in tabs]
+            senders = [threading.Thread(target=tab.upload, args=(button, f"huge{i}.webp", huge_webp))
+                       for i, (tab, button) in enumerate(zip(tabs, buttons))]
+            for sender in senders:
+                sender.start()
+            for sender in senders:
+                sender.join()
+            for tab in tabs:
+                assert tab.notification("Done", timeout=200)
+            assert served.peak_mb() - before < 650, served.peak_mb() - before  # three decodes at once: 900 MB
+        finally:
+            for tab in tabs:
+                tab.close()
