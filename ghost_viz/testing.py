@@ -131,11 +131,22 @@ def wait_http(url: str, timeout: float = 15.0) -> None:
             time.sleep(0.1)
 
 
+def _size_binary_placeholders(value: Any, lengths) -> None:
+    """Give each of a message's binary-array placeholders its size (``nbytes``); the bytes are not kept."""
+    children = value.values() if isinstance(value, dict) else value if isinstance(value, list) else ()
+    for child in children:
+        if isinstance(child, dict) and "__binary_index" in child:
+            child["nbytes"] = lengths[child["__binary_index"]]
+        else:
+            _size_binary_placeholders(child, lengths)
+
+
 class WireClient:
     """A client that speaks viser's websocket protocol with no browser, as a script or an attacker would.
 
     It sends viser's own message classes (msgpack) and decodes what the server sends (zstd-compressed
-    msgpack windows; binary array buffers are left undecoded). ``messages`` holds every message received.
+    msgpack windows; a binary array is kept as its placeholder, ``{"dtype", "nbytes"}``, not its bytes).
+    ``messages`` holds every message received.
     """
 
     def __init__(self, port: int, *, origin: str | None = None, host: str | None = None, timeout: float = 15.0) -> None:
@@ -164,6 +175,9 @@ class WireClient:
             for raw in self.ws:
                 size, compressed = int.from_bytes(raw[:8], "little"), int.from_bytes(raw[8:16], "little")
                 window = msgspec.msgpack.decode(zstd.decompress(raw[16 : 16 + compressed], max_output_size=size))
+                lengths = window.get("binaryBufferLengths", ())
+                for message in window["messages"]:
+                    _size_binary_placeholders(message, lengths)
                 with self._changed:
                     self.messages.extend(window["messages"])
                     self._changed.notify_all()

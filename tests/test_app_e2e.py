@@ -121,3 +121,14 @@ def test_upload_a_cleargrasp_frame_in_a_real_browser(app, page, cleargrasp_real_
     upload.locator("xpath=preceding-sibling::input[@type='file']").set_input_files(str(broken))
     page.get_by_text("Upload rejected").wait_for()
     assert tab.state.result is result
+
+    # A file over the upload limit is refused with a visible message, and the button's spinner ends.
+    from ghost_viz.inputs import MAX_UPLOAD_BYTES
+
+    big = tmp_path / "big.png"
+    big.write_bytes(b"\x89PNG\r\n\x1a\n" + b"\x00" * (MAX_UPLOAD_BYTES + 2**20))
+    rejected = page.get_by_text("Upload rejected").count()
+    upload.locator("xpath=preceding-sibling::input[@type='file']").set_input_files(str(big))
+    page.get_by_text("is 51 MB; the limit is 50 MB").wait_for()
+    _wait(lambda: page.get_by_text("Upload rejected").count() > rejected and upload.is_enabled(), "the spinner to end")
+    assert tab.state.result is result
