@@ -6,10 +6,14 @@
    stage; the table shows the median of each.
 2. Memory: three more tabs each upload a 1280x720 photo, so four tabs each hold a 1280x720 run; the
    server process's peak resident memory (VmHWM) is read from /proc.
-3. ``--screenshots DIR`` saves docs/app-*.png screenshots of a tab (3D view, layers, metrics, debug) and
+3. Browser cost, for each display budget (``--shown-points``, the points per cloud sent to the browser):
+   the seconds from opening a tab to its first clouds on the canvas, for one tab and for ``--tabs`` tabs
+   opened at once (the last of them), and from a 1280x720 upload to its clouds on the canvas
+   (``CANVAS_SIGNATURE_JS`` changes), all measured in the page by headless Chromium (SwiftShader).
+4. ``--screenshots DIR`` saves docs/app-*.png screenshots of a tab (3D view, layers, metrics, debug) and
    the figure its Export tab downloads (app-figure.png).
 
-    python benchmarks/app_latency.py [--repeats 5] [--json PATH] [--screenshots docs]
+    python benchmarks/app_latency.py [--repeats 5] [--tabs 5] [--json PATH] [--screenshots docs]
 
 Models: the embedded default (assets/weights: GHOST-lite and mono-lite). Photos: ClearGrasp real frames
 (shared/data/cleargrasp-sample), which also give the ground truth shown in the screenshots.
@@ -35,13 +39,21 @@ import cv2
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ghost_viz.testing import CANVAS_DRAWN_JS, CHROMIUM, CHROMIUM_FLAGS, close_webgl_warning, wait_http  # noqa: E402
+from ghost_viz.testing import (  # noqa: E402
+    CANVAS_DRAWN_JS,
+    CANVAS_SIGNATURE_JS,
+    CHROMIUM,
+    CHROMIUM_FLAGS,
+    close_webgl_warning,
+    wait_http,
+)
 
 SHARED = Path(os.environ.get("GHOST_SHARED_DATA", ROOT.parent / "shared" / "data"))
 CLEARGRASP = SHARED / "cleargrasp-sample"
 PHOTOS = [CLEARGRASP / "real-val" / "d435" / f"{n}-transparent-rgb-img.jpg" for n in ("000000080", "000000123")]
 SHOWN = re.compile(r"tab (\d+) showed run (\d+) \((\d+)x(\d+)\): (\{.*\})")
 MODELS = "embedded default (GHOST-lite + mono-lite)"  # the server runs with no weight flags
+BUDGETS = (80_000, 320_000)  # the default display budget, and every point of a cloud (the old behaviour)
 STAGE_ORDER = ("decode", "queue", "backbone", "transdino", "transdecomp", "dafnet", "geosemtransnet", "depth_raw",
                "depth_ghost", "metrics", "clouds")  # fmt: skip
 
@@ -125,6 +137,7 @@ def main() -> int:
     parser.add_argument("--repeats", type=int, default=5, help="640x480 uploads to time (median reported)")
     parser.add_argument("--json", type=Path, default=None, help="write the numbers here")
     parser.add_argument("--screenshots", type=Path, default=None, help="save app-*.png screenshots into this folder")
+    parser.add_argument("--tabs", type=int, default=5, help="tabs opened at once for the browser-cost table")
     args = parser.parse_args()
     if not Path(CHROMIUM).exists():
         print(f"{CHROMIUM} is missing: apt-get install -y chromium", file=sys.stderr)
@@ -171,19 +184,81 @@ def main() -> int:
         finally:
             server.stop()
 
+        browser_cost = {budget: _browser_cost(_with_budget(flags, budget), tmp, large[0], args.tabs) for budget in BUDGETS}
+
     stages = {k: statistics.median(r["timings"].get(k, 0.0) for r in latency) for k in STAGE_ORDER}
     total = statistics.median(r["timings"]["to_clouds"] for r in latency)
     report = {"models": MODELS, "latency_640x480_s": total, "stages_s": stages, "runs": len(latency),
-              "peak_rss_4x1280x720_mb": peak, "rss_after_mb": current}  # fmt: skip
+              "peak_rss_4x1280x720_mb": peak, "rss_after_mb": current,
+              "browser_s": {str(k): v for k, v in browser_cost.items()}}  # fmt: skip
     print(f"models: {MODELS}")
     print(f"640x480 upload -> both clouds in the scene, median of {len(latency)}: {total:.3f} s (target <= 1.5 s)")
     print("| stage | median s |\n|---|---|")
     for k, v in stages.items():
         print(f"| {k} | {v:.3f} |")
     print(f"server peak RSS with four tabs each holding a 1280x720 run: {peak:.0f} MB (target <= 3072 MB); now {current:.0f} MB")
+    print(f"browser (headless Chromium, software WebGL): seconds to clouds on the canvas, {args.tabs} tabs at once")
+    print("| points per cloud shown | one tab opened | last of the tabs opened at once | 1280x720 upload |\n|---|---|---|---|")
+    for budget, cost in browser_cost.items():
+        print(f"| {budget:,} | {cost['one_tab']:.1f} | {cost['tabs_at_once']:.1f} | {cost['upload_1280x720']:.1f} |")
     if args.json:
         args.json.write_text(json.dumps(report, indent=2) + "\n")
     return 0
+
+
+def _with_budget(flags: list[str], budget: int) -> list[str]:
+    return [*flags, "--shown-points", str(budget)]
+
+
+def _wait_drawn(page, deadline: float) -> None:
+    while page.evaluate(f"({CANVAS_DRAWN_JS})") < 0.05:
+        if time.time() > deadline:
+            raise TimeoutError("the clouds never reached the canvas")
+        time.sleep(0.1)
+
+
+def _browser_cost(flags: list[str], tmp: Path, photo: Path, tabs: int) -> dict[str, float]:
+    """Seconds to clouds on the canvas, measured in the page (see the module docstring, point 3)."""
+    from playwright.sync_api import sync_playwright
+
+    server = Server(flags, tmp / f"sessions-{flags[-1]}")
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_FLAGS)
+
+            def new_page():
+                page = browser.new_context(viewport={"width": 1400, "height": 900}).new_page()
+                page.set_default_timeout(600_000)
+                return page
+
+            first = new_page()
+            start = time.time()
+            first.goto(server.url)
+            _wait_drawn(first, start + 600)
+            one_tab = time.time() - start
+            pages = [new_page() for _ in range(tabs)]
+            start = time.time()
+            for page in pages:
+                page.goto(server.url, wait_until="commit")
+            for page in pages:
+                _wait_drawn(page, start + 900)
+            at_once = time.time() - start
+            for page in pages:
+                page.context.close()
+            time.sleep(2)  # the closed tabs' runs leave the queue
+            before, runs = first.evaluate(f"({CANVAS_SIGNATURE_JS})"), len(server.runs())
+            start = time.time()
+            _upload(first, photo)
+            server.wait_runs(runs + 1)
+            while first.evaluate(f"({CANVAS_SIGNATURE_JS})") == before:
+                if time.time() > start + 600:
+                    raise TimeoutError("the upload's clouds never reached the canvas")
+                time.sleep(0.1)
+            upload = time.time() - start
+            browser.close()
+    finally:
+        server.stop()
+    return {"one_tab": one_tab, "tabs_at_once": at_once, "upload_1280x720": upload}
 
 
 def _screenshots(page, folder: Path) -> None:

@@ -31,7 +31,7 @@ from ghost_viz.inputs import fit_for_models
 from ghost_viz.origin import OriginPolicy, guard_handshakes
 from ghost_viz.rerun_log import MAX_RECORDING_BYTES, repair_recordings
 from ghost_viz.scene import MAX_CLOUD_POINTS, Cloud, build_clouds
-from ghost_viz.state import RunOptions, RunResult
+from ghost_viz.state import RunOptions, RunResult, ViewSettings
 from ghost_viz.tab import Tab
 from ghost_viz.worker import ModelQueue
 
@@ -71,6 +71,7 @@ class GhostVizApp:
         preload: bool = True,
         allow_origins: tuple[str, ...] = (),
         max_recording_bytes: int = MAX_RECORDING_BYTES,
+        shown_points: int = ViewSettings.shown_points,
     ) -> None:
         self.engine = engine
         self.queue = ModelQueue()
@@ -81,6 +82,7 @@ class GhostVizApp:
         self.session_dir = Path(session_dir)
         self.session_dir.mkdir(parents=True, exist_ok=True)
         self.max_recording_bytes = max_recording_bytes
+        self.shown_points = int(min(max(shown_points, 10_000), MAX_CLOUD_POINTS))  # each new tab's display budget
         for path in repair_recordings(self.session_dir):
             log.warning("recording %s was left open by a crash; its footer is restored", path)
         self.max_points = max_points
@@ -189,6 +191,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_depth_model_arguments(parser, default=DEFAULT_DEPTH)
     parser.add_argument("--data", default=None, help="a dataset folder to pick frames from (any layout open_dataset reads)")
     parser.add_argument("--session-dir", default="ghost-viz-sessions", help="where each tab's .rrd recording goes")
+    parser.add_argument("--shown-points", type=int, default=ViewSettings.shown_points,
+                        help="points per cloud sent to the browser at first (the 3D tab's slider changes it; "
+                             "exports keep every pixel) (default: %(default)s)")
     parser.add_argument("--max-recording-mb", type=float, default=MAX_RECORDING_BYTES / 2**20,
                         help="a tab's recording stops growing at this size (default: %(default).0f)")
     parser.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
@@ -214,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         app = GhostVizApp(engine, host=args.host, port=args.port, data=args.data, session_dir=args.session_dir,
-                          allow_origins=tuple(args.allow_origin), max_recording_bytes=int(args.max_recording_mb * 2**20))
+                          allow_origins=tuple(args.allow_origin), max_recording_bytes=int(args.max_recording_mb * 2**20), shown_points=args.shown_points)
     except (FileNotFoundError, ValueError) as error:
         print(f"ghost-viz: {error}", file=sys.stderr)
         return 2

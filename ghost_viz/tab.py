@@ -65,6 +65,7 @@ class Tab:
     def __init__(self, app: GhostVizApp, client: viser.ClientHandle) -> None:
         self.app, self.client = app, client
         self.state = TabState(client.client_id)
+        self.state.view.shown_points = app.shown_points
         self.panels: Panels = make_panels(client.gui, frames=app.frame_names, view=self.state.view,
                                           fov_deg=self.state.options.fov_deg)
         self.recording = TabRecording(recording_path(app.session_dir, client.client_id), tab_id=client.client_id,

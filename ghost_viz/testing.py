@@ -38,6 +38,19 @@ CANVAS_DRAWN_JS = """() => {
 }"""
 
 
+# A cheap fingerprint of the 3D canvas (every 64th pixel summed with its index): it changes when new
+# clouds are drawn, and lets a benchmark time when they reached the screen.
+CANVAS_SIGNATURE_JS = """() => {
+  const c = [...document.querySelectorAll('canvas')].sort((a, b) => b.width*b.height - a.width*a.height)[0];
+  const t = document.createElement('canvas'); t.width = c.width; t.height = c.height;
+  const g = t.getContext('2d'); g.drawImage(c, 0, 0);
+  const d = g.getImageData(0, 0, c.width, c.height).data;
+  let sum = 0;
+  for (let i = 0; i < d.length; i += 256) sum = (sum + d[i] * (i % 9973) + d[i+1]) % 1000000007;
+  return sum;
+}"""
+
+
 def close_webgl_warning(page) -> None:
     """Dismiss viser's "Software WebGL rendering detected" notice (headless Chromium renders in software)."""
     page.add_style_tag(content="#webgl-software-rendering { display: none !important; }")
