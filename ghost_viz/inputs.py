@@ -1,14 +1,17 @@
 """Uploads -> arrays in the project's conventions, with caps, so a hostile or broken file is one error.
 
 Everything a browser sends is untrusted: the kind of file is decided by its magic bytes (never by its
-name or the browser's MIME type), the size is capped before decoding, the pixel count is read from the
-header and capped before any pixel is decoded, and every decoder failure becomes an ``UploadError``
-whose message names the file. The caller turns that into a notification in the tab that sent it.
+name or the browser's MIME type), the size is capped before decoding, and what the file will decode to
+(pixels, and pixels x channels x bit depth) is read from its header and capped before any pixel is
+decoded. Header walks only move forward and check every declared size against the bytes given. A photo
+is shrunk to the working size in its own 8/16-bit samples before it becomes float. Every decoder
+failure becomes an ``UploadError`` whose message names the file; the caller turns that into a
+notification in the tab that sent it. docs/RELIABILITY.md lists the caps.
 
 Accepted: photos as PNG (8/16-bit), JPEG, WEBP or EXR; masks as PNG/JPEG/WEBP/EXR; ground-truth depth
 as ``.npy`` (metres), EXR (first channel, metres) or 16-bit PNG (millimetres); intrinsics as JSON or
 YAML (``fx, fy, cx, cy`` with optional ``xres, yres``, or ``K`` as a 3x3 list) or plain text with 4 or 9
-numbers.
+numbers, checked once scaled to the photo (``validate_intrinsics``).
 """
 
 from __future__ import annotations

@@ -110,8 +110,9 @@ class TabRecording:
         if result.gt_depth is not None:
             depths["gt"] = result.gt_depth
         for name in CLOUDS:
-            if name not in depths:
-                rec.log(f"world/{name}", rr.Clear(recursive=True))
+            if name not in depths:  # this run has no such cloud: clear what an earlier run logged there
+                for entity in ("camera", "camera/image", "camera/depth", "points"):
+                    rec.log(f"world/{name}/{entity}", rr.Clear(recursive=False))
                 continue
             rec.log(f"world/{name}/camera", rr.Pinhole(image_from_camera=result.K, width=w, height=h,
                                                        camera_xyz=rr.ViewCoordinates.RDF))
