@@ -152,6 +152,21 @@ def test_mono_lite_on_an_imagenet_efficientnet_trains_and_reloads_without_the_im
         torch.testing.assert_close(model(rgb), task.model(rgb), atol=2e-2, rtol=1e-2)  # the file is float16
 
 
+def test_mono_fine_tuning_takes_the_architecture_of_the_weights_it_starts_from(frames):
+    import argparse
+
+    from ghost.downstream.mono import DEFAULT_WEIGHTS_DIR, load_mono
+    from ghost.train.cli import _make_task
+
+    shipped, _ = load_mono(DEFAULT_WEIGHTS_DIR)
+    args = argparse.Namespace(stage="mono", config=None, resolution=SIZE, val_limit=None, object_weight=1.0,
+                              max_aspect=None, camera=False, init=DEFAULT_WEIGHTS_DIR)
+    task = _make_task(args, frames, frames)
+    assert task.model.config.encoder == shipped.config.encoder == "efficientnet-lite0"
+    for name, tensor in shipped.state_dict().items():
+        assert torch.equal(task.model.state_dict()[name], tensor), name
+
+
 def _fine_tune_shipped_transdino_args(size, config=None):
     """`ghost train transdino`'s parsed arguments for `--backbone W --init W` with W the shipped weights."""
     import argparse

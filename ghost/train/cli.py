@@ -204,14 +204,18 @@ def _make_task(args, train_cache, val_cache):
         from ghost.train.augment import CameraModel
 
         overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in dict(args.config or []).items()}
-        config = dataclasses.replace(MonoLiteConfig(input_width=args.resolution[1]), **overrides)
+        initial = None
+        if args.init is not None:  # fine-tuning keeps the architecture of the weights it starts from
+            from ghost.downstream.mono import load_mono
+
+            initial = load_mono(args.init)[0]
+        base = initial.config if initial is not None else MonoLiteConfig(input_width=args.resolution[1])
+        config = dataclasses.replace(base, **overrides)
         task = MonoTask(train_cache, val_cache, args.resolution, config, val_limit=args.val_limit,
                         object_weight=args.object_weight, max_aspect=args.max_aspect,
                         camera=CameraModel() if args.camera else None)
-        if args.init is not None:
-            from ghost.downstream.mono import load_mono
-
-            task.model.load_state_dict(load_mono(args.init)[0].state_dict())
+        if initial is not None:
+            task.model.load_state_dict(initial.state_dict())
         return task
     from ghost.train import stages
 
