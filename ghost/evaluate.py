@@ -91,8 +91,7 @@ def evaluate(
         pipeline: ``GhostPipeline`` or a callable with its signature; None scores only raw and opaque.
         align: how a non-metric prediction is fitted to the ground truth, one of ``ALIGNMENTS``.
         normal_baseline: pixels between neighbours for normals from depth; default
-            max(1, round(min(H, W) / 128)): 2 px at 256 x 192, 6 px at 1280 x 720, the baseline at which
-            the ground-truth depth of synth-v1 and ClearGrasp real best reproduces their stored normals.
+            ``geometry.normal_baseline`` of each frame's size.
         gt_normals: the reference normals: ``"stored"`` (the dataset's, as the paper scores them) or
             ``"depth"`` (derived from the ground-truth depth by the same point-cloud protocol as the
             predictions). synth-v1 stores Mitsuba's interpolated shading normals, which round off the
@@ -193,7 +192,7 @@ def evaluate_frame(
 
         sample = sample.replace(rgb=ndimage.gaussian_filter(sample.rgb, (input_blur, input_blur, 0), mode="reflect"))
     h, w = sample.size
-    baseline = normal_baseline or max(1, round(min(h, w) / 128))
+    baseline = normal_baseline or geometry.normal_baseline(h, w)
     if gt_normals == "depth":
         reference = geometry.normals_from_depth(sample.depth, sample.K, baseline=baseline)
         sample = sample.replace(normals=reference.astype(np.float32))

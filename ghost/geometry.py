@@ -127,6 +127,16 @@ def point_cloud(
     return points[keep], (None if rgb is None else np.asarray(rgb, dtype=np.float32)[keep])
 
 
+def normal_baseline(height: int, width: int) -> int:
+    """Pixels between neighbours for normals from depth, for an (H, W) map: max(1, round(min(H, W) / 128)).
+
+    2 px at 256 x 192, 6 px at 1280 x 720: the baseline at which the ground-truth depth of synth-v1 and
+    of ClearGrasp's real frames best reproduces their stored normals. ``ghost eval`` and the app both
+    use it, so one frame scores the same in the table and in the browser.
+    """
+    return max(1, round(min(height, width) / 128))
+
+
 def normals_from_depth(depth: np.ndarray, K: np.ndarray, *, baseline: int = 1) -> np.ndarray:
     """Unit normals (H, W, 3) of the back-projected surface, 0 where they cannot be formed.
 

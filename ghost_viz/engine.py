@@ -111,7 +111,7 @@ class Engine:
             if sample.normals is not None:
                 normals = sample.normals
             elif sample.depth is not None and sample.K is not None:
-                baseline = max(1, round(min(h, w) / 256))
+                baseline = geometry.normal_baseline(h, w)
                 normals, _ = cached(cache, "gt_normals", (sample.depth, _k_key(sample.K)),
                                     lambda: geometry.normals_from_depth(sample.depth, sample.K, baseline=baseline))
                 notes.append("ground-truth normals taken from the ground-truth depth")
@@ -185,7 +185,7 @@ class Engine:
             tell(STAGE_LABELS["metrics"], timings)
             region = sample.mask if sample.mask is not None else layers.mask
             truth = Sample(name=sample.name, rgb=sample.rgb, mask=region, depth=sample.depth, normals=sample.normals, K=K)
-            baseline = max(1, round(min(h, w) / 256))
+            baseline = geometry.normal_baseline(h, w)
             metrics = {}
             for row, shown in depths.items():
                 values, _, _ = score_prediction(DepthPrediction(depth=shown.depth, metric=True), truth, align="none",

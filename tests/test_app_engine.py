@@ -236,3 +236,24 @@ def _rrd_print(path: Path) -> str:
     out = subprocess.run([str(rerun), "rrd", "print", "-v", str(path)], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     return out.stdout
+
+
+def test_the_app_and_ghost_eval_score_a_frame_alike():
+    """One normals baseline (geometry.normal_baseline) for the browser's metrics and the eval table."""
+    from ghost.evaluate import evaluate_frame
+
+    h, w = 384, 512  # large enough that min(h, w) / 128 and / 256 round to different baselines
+    rng = np.random.default_rng(2)
+    rgb = rng.random((h, w, 3), dtype=np.float32)
+    K = geometry.intrinsics_matrix(400.0, 400.0, (w - 1) / 2, (h - 1) / 2)
+    mask = np.zeros((h, w), bool)
+    mask[100:250, 150:350] = True
+    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+    depth = 1.0 + 0.001 * u + 0.0005 * v + 0.05 * np.sin(u / 9.0) * mask
+    sample = Sample(name="same", rgb=rgb, mask=mask, depth=depth.astype(np.float32), K=K,
+                    normals=geometry.normals_from_depth(depth, K))
+    app = Engine(StubPipeline(), CountingDepth()).compute(sample, RunOptions(), {}, index=1).metrics
+    table, _ = evaluate_frame(sample, CountingDepth(), StubPipeline(), align="none")
+    for row in ("raw", "ghost"):
+        assert app[row]["normal_mean"] == pytest.approx(table[row][0]["normal_mean"], abs=1e-6), row
+        assert app[row]["rmse"] == pytest.approx(table[row][0]["rmse"], abs=1e-6), row
