@@ -184,7 +184,8 @@ def main() -> int:
         finally:
             server.stop()
 
-        browser_cost = {budget: _browser_cost(_with_budget(flags, budget), tmp, large[0], args.tabs) for budget in BUDGETS}
+        browser_cost = {budget: _browser_cost(_with_budget(flags, budget), tmp, large[0], args.tabs)
+                        for budget in BUDGETS}
 
     stages = {k: statistics.median(r["timings"].get(k, 0.0) for r in latency) for k in STAGE_ORDER}
     total = statistics.median(r["timings"]["to_clouds"] for r in latency)
@@ -198,7 +199,8 @@ def main() -> int:
         print(f"| {k} | {v:.3f} |")
     print(f"server peak RSS with four tabs each holding a 1280x720 run: {peak:.0f} MB (target <= 3072 MB); now {current:.0f} MB")
     print(f"browser (headless Chromium, software WebGL): seconds to clouds on the canvas, {args.tabs} tabs at once")
-    print("| points per cloud shown | one tab opened | last of the tabs opened at once | 1280x720 upload |\n|---|---|---|---|")
+    print("| points per cloud shown | one tab opened | last of the tabs opened at once | 1280x720 upload |")
+    print("|---|---|---|---|")
     for budget, cost in browser_cost.items():
         print(f"| {budget:,} | {cost['one_tab']:.1f} | {cost['tabs_at_once']:.1f} | {cost['upload_1280x720']:.1f} |")
     if args.json:

@@ -219,7 +219,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         app = GhostVizApp(engine, host=args.host, port=args.port, data=args.data, session_dir=args.session_dir,
-                          allow_origins=tuple(args.allow_origin), max_recording_bytes=int(args.max_recording_mb * 2**20), shown_points=args.shown_points)
+                          allow_origins=tuple(args.allow_origin), max_recording_bytes=int(args.max_recording_mb * 2**20),
+                          shown_points=args.shown_points)
     except (FileNotFoundError, ValueError) as error:
         print(f"ghost-viz: {error}", file=sys.stderr)
         return 2

@@ -156,7 +156,8 @@ def make_panels(gui: viser.GuiApi, *, frames: list[str], view: ViewSettings, fov
     return Panels(
         input=InputPanel(photo, mask, depth, intrinsics_file, frame, load_frame, intrinsics, fov, run, progress, status),
         layers=LayerPanel(images, scale),
-        view=ViewPanel(point_size, color_by, mask_only, min_confidence, spacing, shown_points, show, frustums, reset_view, note),
+        view=ViewPanel(point_size, color_by, mask_only, min_confidence, spacing, shown_points, show, frustums, reset_view,
+                       note),
         debug=DebugPanel(gt_mask, gt_normals, drop_transdecomp, drop_dafnet, summary),
         metrics=metrics,
         export=ExportPanel(figure, cloud_format, clouds, layers, recording),

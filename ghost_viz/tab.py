@@ -16,8 +16,8 @@ import math
 import tempfile
 import threading
 import time
-from pathlib import Path
 from concurrent.futures import CancelledError
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
@@ -152,12 +152,13 @@ class Tab:
         return upload.name, upload.content
 
     def _decode(self, what: str, decode: Callable[[], Any]) -> Any:
-        """Run ``decode`` on the app's decode queue (one decode at a time, whoever sent it), telling the tab its place."""
+        """``decode()`` on the app's decode queue (one decode at a time, whoever sent it); the tab is told its place."""
         note = self.client.add_notification("Reading", f"{what}…", loading=True, with_close_button=False)
 
         def on_position(ahead: int) -> None:
             if ahead > 0:
-                note.title, note.body = "Waiting to read", f"{ahead} upload{'s' if ahead > 1 else ''} from other tabs ahead of yours."
+                plural = "s" if ahead > 1 else ""
+                note.title, note.body = "Waiting to read", f"{ahead} upload{plural} from other tabs ahead of yours."
             else:
                 note.title, note.body = "Reading", f"{what}…"
 
@@ -345,8 +346,9 @@ class Tab:
             start = time.perf_counter()
             if not self.recording.log_run(result, clouds) and not self._told_recording_full:
                 self._told_recording_full = True
-                self.notify("Recording full", f"{self.recording.path.name} reached {self.recording.max_bytes / 2**20:.0f} MB: "
-                            "later runs are not recorded. Export it, then reload the tab to start a new one.",
+                self.notify("Recording full",
+                            f"{self.recording.path.name} reached {self.recording.max_bytes / 2**20:.0f} MB: later runs "
+                            "are not recorded. Export it, then reload the tab to start a new one.",
                             color="yellow", seconds=None)
             timings["rerun"] = time.perf_counter() - start
         if total is not None:

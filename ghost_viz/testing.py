@@ -173,8 +173,8 @@ class WireClient:
         self.messages: list[dict] = []
         self._changed = threading.Condition()
         sock = socket.create_connection(("127.0.0.1", port), timeout=timeout)
-        self.ws = connect(f"ws://{host or f'127.0.0.1:{port}'}/", sock=sock, subprotocols=[f"viser-v{viser.__version__}"],
-                          origin=origin, open_timeout=timeout, max_size=None, compression=None)
+        self.ws = connect(f"ws://{host or f'127.0.0.1:{port}'}/", sock=sock, origin=origin, open_timeout=timeout,
+                          subprotocols=[f"viser-v{viser.__version__}"], max_size=None, compression=None)
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
 

@@ -3,8 +3,8 @@
 The GHOST pipeline and the depth models are not thread-safe, and two runs at once on two cores would
 only slow each other down; viser, however, runs callbacks on a pool of 32 threads. Every job that
 touches a model therefore goes through the app's model queue, and every upload decode through its
-decode queue (so concurrent uploads hold one decode's memory, not one each). A job's owner (its tab) is told its place while it
-waits, and a closed tab's waiting jobs are cancelled.
+decode queue (so concurrent uploads hold one decode's memory, not one each). A job's owner (its tab)
+is told its place while it waits, and a closed tab's waiting jobs are cancelled.
 """
 
 from __future__ import annotations

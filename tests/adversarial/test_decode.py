@@ -37,7 +37,8 @@ def _exr_declaring(width: int, height: int, channels: int) -> bytes:
     def attribute(name: bytes, kind: bytes, value: bytes) -> bytes:
         return name + b"\x00" + kind + b"\x00" + struct.pack("<i", len(value)) + value
 
-    chlist = b"".join(f"C{i:02d}".encode() + b"\x00" + struct.pack("<iB3xii", 2, 0, 1, 1) for i in range(channels)) + b"\x00"
+    entry = struct.pack("<iB3xii", 2, 0, 1, 1)  # FLOAT samples, linear 0, x/y sampling 1
+    chlist = b"".join(f"C{i:02d}".encode() + b"\x00" + entry for i in range(channels)) + b"\x00"
     window = struct.pack("<4i", 0, 0, width - 1, height - 1)
     return (b"\x76\x2f\x31\x01\x02\x00\x00\x00" + attribute(b"channels", b"chlist", chlist)
             + attribute(b"dataWindow", b"box2i", window) + attribute(b"displayWindow", b"box2i", window) + b"\x00")

@@ -78,8 +78,10 @@ def _npy(header: dict, body: bytes = b"", version: tuple[int, int] = (1, 0)) -> 
 
 
 NPY_CASES = {
-    "declares 80 GB in 100 bytes": _npy({"descr": "<f8", "fortran_order": False, "shape": (100_000, 100_000)}, b"\x00" * 100),
-    "declares more rows than it holds": _npy({"descr": "<f4", "fortran_order": False, "shape": (2000, 2000)}, b"\x00" * 4000),
+    "declares 80 GB in 100 bytes": _npy({"descr": "<f8", "fortran_order": False, "shape": (100_000, 100_000)},
+                                        b"\x00" * 100),
+    "declares more rows than it holds": _npy({"descr": "<f4", "fortran_order": False, "shape": (2000, 2000)},
+                                             b"\x00" * 4000),
     "object array": _npy({"descr": "|O", "fortran_order": False, "shape": (2,)}, b"\x00" * 16),
     "header length past the end": b"\x93NUMPY\x02\x00" + struct.pack("<I", 2**31) + b"{",
     "not a header": b"\x93NUMPY\x01\x00\x10\x00" + b"not python at all",
