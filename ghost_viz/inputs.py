@@ -296,6 +296,10 @@ def _shrink(array: np.ndarray, max_side: int) -> np.ndarray:
     if array.dtype not in (np.uint8, np.uint16, np.float32):
         array = array.astype(np.float32)
     size = (max(1, round(w * scale)), max(1, round(h * scale)))
+    if array.ndim == 3 and array.shape[2] > 4:  # OpenCV resizes at most 4 channels at a time
+        groups = [cv2.resize(np.ascontiguousarray(array[..., i : i + 4]), size, interpolation=cv2.INTER_AREA)
+                  for i in range(0, array.shape[2], 4)]
+        return np.dstack(groups)
     return cv2.resize(array, size, interpolation=cv2.INTER_AREA)
 
 
@@ -346,11 +350,11 @@ def decode_image(data: bytes, name: str, max_side: int = MAX_WORK_SIDE) -> Photo
     check_photo_shape(header.width, header.height, name)
     notes: list[str] = []
     if kind == "exr":
-        linear = _decode_exr(data, name)
-        original = linear.shape[:2]
+        linear = _shrink(_decode_exr(data, name), max_side)  # every channel: a slice would be copied first
+        original = (header.height, header.width)
         if linear.ndim == 3 and linear.shape[2] > 3:
             linear = linear[..., :3]
-        rgb = _to_rgb(_linear_to_srgb(_shrink(np.ascontiguousarray(linear), max_side)), name)
+        rgb = _to_rgb(_linear_to_srgb(linear), name)
         notes.append("EXR read as linear light and converted to sRGB")
     else:
         raw = _decode_raster(data, kind, name, max_side)

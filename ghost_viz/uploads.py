@@ -4,7 +4,8 @@ viser buffers an upload's parts in memory until all of them have arrived and onl
 total with the declared size; it has no limit of its own. ``UploadLimits`` watches the same messages on
 the tab's connection (its handlers run right after viser's, on the event loop) and drops a transfer, with
 its buffered parts, as soon as:
-- its declared size is over ``MAX_UPLOAD_BYTES``;
+- its declared size is over ``MAX_UPLOAD_BYTES``, or it declares more than ``MAX_PARTS`` parts (each
+  buffered part costs a Python object besides its bytes; viser's browser client sends 512 KiB parts);
 - the bytes received so far pass its declared size or ``MAX_UPLOAD_BYTES``;
 - the tab would hold more than ``MAX_TRANSFERS`` transfers or ``MAX_BUFFERED_BYTES`` at once.
 Dropping it also tells the browser that the transfer is over (a final acknowledgement), so its
@@ -29,6 +30,7 @@ log = logging.getLogger(__name__)
 
 MAX_TRANSFERS = 4  # the input panel has four upload buttons
 MAX_BUFFERED_BYTES = 2 * MAX_UPLOAD_BYTES  # what one tab may hold in unfinished uploads at once
+MAX_PARTS = 4096  # 12.5 KB a part on average for a 50 MB file
 
 
 class UploadLimits:
@@ -54,6 +56,9 @@ class UploadLimits:
         if message.size_bytes > MAX_UPLOAD_BYTES:
             self._drop(message.transfer_uuid, message.source_component_uuid, message.size_bytes,
                        f"{name} is {message.size_bytes / 2**20:.0f} MB; the limit is {MAX_UPLOAD_BYTES / 2**20:.0f} MB")
+        elif message.part_count > MAX_PARTS:
+            self._drop(message.transfer_uuid, message.source_component_uuid, message.size_bytes,
+                       f"{name} is sent in {message.part_count:,} parts; at most {MAX_PARTS:,} are accepted")
         elif len(self.uploads) > MAX_TRANSFERS:
             self._drop(message.transfer_uuid, message.source_component_uuid, message.size_bytes,
                        f"{name}: {MAX_TRANSFERS} uploads are already under way in this tab; wait for them")

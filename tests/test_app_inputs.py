@@ -196,3 +196,23 @@ def test_extra_layers_must_show_the_same_view():
     assert out.shape == (720, 1280) and out.dtype == np.bool_
     with pytest.raises(UploadError, match="same view"):
         inputs.match_size(np.zeros((100, 100), bool), (720, 1280), "mask", (1080, 1920))
+
+
+def _exr(path, channels: dict[str, np.ndarray]) -> bytes:
+    import OpenEXR
+
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    with OpenEXR.File(header, channels) as exr:
+        exr.write(str(path))
+    return path.read_bytes()
+
+
+def test_a_many_channel_exr_photo_is_shrunk_and_keeps_its_colour(tmp_path):
+    h, w = 1400, 2100  # shrunk to 853x1280
+    planes = {name: np.full((h, w), value, np.float16) for name, value in zip("RGBA", (0.2, 0.5, 0.8, 1.0))}
+    planes.update({f"extra.{i}": np.zeros((h, w), np.float16) for i in range(3)})  # 7 channels in all
+    photo = inputs.decode_image(_exr(tmp_path / "many.exr", planes), "many.exr")
+    assert photo.rgb.shape == (853, 1280, 3) and photo.original_size == (h, w)
+    srgb = [1.055 * v ** (1 / 2.4) - 0.055 for v in (0.2, 0.5, 0.8)]
+    np.testing.assert_allclose(photo.rgb[400, 600], srgb, atol=2e-3)
+    assert any("shrunk" in note for note in photo.notes)

@@ -84,7 +84,14 @@ def read_exr(path: str | Path) -> np.ndarray:
     if not arrays:
         raise ValueError(f"EXR file {path} has no channels")
     planes = [a if a.ndim == 3 else a[..., None] for a in arrays]
-    image = np.concatenate(planes, axis=2).astype(np.float32)
+    if len({p.shape[:2] for p in planes}) != 1:
+        raise ValueError(f"EXR file {path} has channels of different sizes (subsampled channels are not read)")
+    # One float32 array filled plane by plane: the file's samples and this copy, never a third.
+    image = np.empty((*planes[0].shape[:2], sum(p.shape[2] for p in planes)), np.float32)
+    start = 0
+    for plane in planes:
+        image[..., start : start + plane.shape[2]] = plane
+        start += plane.shape[2]
     return image[..., 0] if image.shape[2] == 1 else image
 
 

@@ -61,6 +61,26 @@ def test_an_oversize_declaration_is_refused_at_once_and_the_spinner_ends(served)
             tab.close()
 
 
+def test_a_transfer_in_a_million_tiny_parts_is_refused_at_once(served):
+    from viser import _messages
+
+    with wall_clock(60):
+        tab = served.tab()
+        try:
+            photo = tab.upload_button("Upload photo")
+            transfer = "tiny-parts"
+            tab.send(_messages.FileTransferStartUpload(source_component_uuid=photo, transfer_uuid=transfer,
+                                                       filename="dust.png", mime_type="image/png",
+                                                       part_count=1_000_000, size_bytes=MB))
+            for index in range(2000):  # each buffered part would cost a Python object
+                tab.send(_messages.FileTransferPart(source_component_uuid=photo, transfer_uuid=transfer,
+                                                    part_index=index, content=b"\x00"))
+            assert "parts" in tab.notification("Upload rejected", timeout=30)["body"]
+            _final_ack(tab, transfer)
+        finally:
+            tab.close()
+
+
 def test_many_transfers_at_once_are_capped_per_tab(served):
     with wall_clock(120):
         tab = served.tab()

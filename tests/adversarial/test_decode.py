@@ -101,6 +101,27 @@ def test_a_huge_photo_is_shrunk_before_it_becomes_float(served, huge_webp):
             tab.close()
 
 
+def test_a_large_exr_photo_costs_its_float32_copy_once(served, tmp_path):
+    import OpenEXR
+
+    h, w = 3000, 4000  # RGBA half: 96 MB in the file's samples, 192 MB as float32
+    planes = {name: np.full((h, w), value, np.float16) for name, value in zip("RGBA", (0.2, 0.4, 0.6, 1.0))}
+    with OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}, planes) as exr:
+        exr.write(str(tmp_path / "big.exr"))
+    del planes
+    with wall_clock(120):
+        tab = served.tab()
+        try:
+            served.reset_peak()
+            before = served.rss_mb()
+            tab.upload(tab.upload_button("Upload photo"), "big.exr", (tmp_path / "big.exr").read_bytes())
+            assert tab.notification("Done", timeout=100)
+            # OpenEXR's planes and one float32 array (about 300 MB); each further full-size copy is 192 MB
+            assert served.peak_mb() - before < 500, served.peak_mb() - before
+        finally:
+            tab.close()
+
+
 def test_concurrent_huge_uploads_hold_one_decode_at_a_time(served, huge_webp):
     with wall_clock(240):
         tabs = [served.tab() for _ in range(3)]
