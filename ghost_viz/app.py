@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import threading
 from pathlib import Path
@@ -56,6 +57,13 @@ def demo_sample(height: int = 480, width: int = 640) -> Sample:
     return Sample(name="demo", rgb=np.clip(rgb, 0, 1).astype(np.float32), K=intrinsics_from_fov(width, height, np.radians(60)))
 
 
+def default_session_dir() -> Path:
+    """Where recordings go without --session-dir: the user's state directory, never the working tree
+    (a session's recordings reach hundreds of MB)."""
+    state = os.environ.get("XDG_STATE_HOME") or Path.home() / ".local" / "state"
+    return Path(state) / "ghost-viz" / "sessions"
+
+
 class GhostVizApp:
     """The server: models, queue, dataset, one ``Tab`` per connected browser tab."""
 
@@ -66,7 +74,7 @@ class GhostVizApp:
         host: str = "127.0.0.1",
         port: int = 8080,
         data: str | Path | None = None,
-        session_dir: str | Path = "ghost-viz-sessions",
+        session_dir: str | Path | None = None,
         max_points: int = MAX_CLOUD_POINTS,
         preload: bool = True,
         allow_origins: tuple[str, ...] = (),
@@ -79,7 +87,7 @@ class GhostVizApp:
         self.decode_queue = ModelQueue(max_pending=8, name="ghost-viz-decode")
         self.dataset = open_dataset(data) if data else self._bundled_samples()
         self.frame_names: list[str] = list(self.dataset.names) if self.dataset is not None else []
-        self.session_dir = Path(session_dir)
+        self.session_dir = Path(session_dir) if session_dir is not None else default_session_dir()
         self.session_dir.mkdir(parents=True, exist_ok=True)
         self.max_recording_bytes = max_recording_bytes
         self.shown_points = int(min(max(shown_points, 10_000), MAX_CLOUD_POINTS))  # each new tab's display budget
@@ -190,7 +198,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--weights", default=None, help="GHOST weights directory (default: the embedded GHOST-lite)")
     add_depth_model_arguments(parser, default=DEFAULT_DEPTH)
     parser.add_argument("--data", default=None, help="a dataset folder to pick frames from (any layout open_dataset reads)")
-    parser.add_argument("--session-dir", default="ghost-viz-sessions", help="where each tab's .rrd recording goes")
+    parser.add_argument("--session-dir", default=None,
+                        help="where each tab's .rrd recording goes (default: $XDG_STATE_HOME/ghost-viz/sessions, "
+                             "else ~/.local/state/ghost-viz/sessions)")
     parser.add_argument("--shown-points", type=int, default=ViewSettings.shown_points,
                         help="points per cloud sent to the browser at first (the 3D tab's slider changes it; "
                              "exports keep every pixel) (default: %(default)s)")

@@ -90,7 +90,8 @@ class Tab:
 
     # --- plumbing ------------------------------------------------------------------------------
 
-    def _guarded(self, fn: Callable[..., None]) -> Callable[..., None]:
+    def _guarded(self, fn: Callable[..., None], failed: str = "Upload rejected") -> Callable[..., None]:
+        """``fn`` as a handler whose every error becomes a notification titled ``failed`` (what failed)."""
         @functools.wraps(fn)
         def wrapper(*args: Any) -> None:
             if self.state.closed:
@@ -98,13 +99,13 @@ class Tab:
             try:
                 fn(*args)
             except UploadError as error:
-                log.info("tab %s: rejected upload: %s", self.state.tab_id, error)
-                self.notify("Upload rejected", str(error), color="red")
+                log.info("tab %s: %s: %s", self.state.tab_id, failed.lower(), error)
+                self.notify(failed, str(error), color="red")
             except QueueFull as error:
                 self.notify("Server busy", str(error), color="yellow")
             except Exception as error:  # noqa: BLE001 - a tab must survive any failure of one action
-                log.exception("tab %s: %s failed", self.state.tab_id, fn.__name__)
-                self.notify("Something went wrong", f"{type(error).__name__}: {error}", color="red")
+                log.exception("tab %s: %s failed", self.state.tab_id, getattr(fn, "__name__", "an action"))
+                self.notify(failed, f"{type(error).__name__}: {error}", color="red")
 
         return wrapper
 
@@ -123,20 +124,20 @@ class Tab:
         p.input.depth.on_upload(g(self.on_depth))
         p.input.intrinsics_file.on_upload(g(self.on_intrinsics))
         if p.input.load_frame is not None:
-            p.input.load_frame.on_click(g(self.on_frame))
-        p.input.run.on_click(g(lambda _: self.request_run()))
+            p.input.load_frame.on_click(g(self.on_frame, "Cannot load the frame"))
+        p.input.run.on_click(g(lambda _: self.request_run(), "Cannot run"))
         for handle in (p.input.intrinsics, p.input.fov, p.debug.gt_mask, p.debug.gt_normals, p.debug.drop_transdecomp,
                        p.debug.drop_dafnet):
-            handle.on_update(g(self.on_options))
+            handle.on_update(g(self.on_options, "Cannot run"))
         for handle in (p.view.point_size, p.view.color_by, p.view.mask_only, p.view.min_confidence, p.view.spacing,
                        p.view.shown_points, p.view.frustums, *p.view.show.values()):
-            handle.on_update(g(self.on_view))
-        p.view.reset_view.on_click(g(lambda _: self.reset_camera()))
-        p.export.figure.on_click(g(self.on_export_figure))
+            handle.on_update(g(self.on_view, "Cannot redraw"))
+        p.view.reset_view.on_click(g(lambda _: self.reset_camera(), "Cannot reset the view"))
+        p.export.figure.on_click(g(self.on_export_figure, "Export failed"))
         for name, button in p.export.clouds.items():
-            button.on_click(g(functools.partial(self.on_export_cloud, name)))
-        p.export.layers.on_click(g(self.on_export_layers))
-        p.export.recording.on_click(g(self.on_export_recording))
+            button.on_click(g(functools.partial(self.on_export_cloud, name), "Export failed"))
+        p.export.layers.on_click(g(self.on_export_layers, "Export failed"))
+        p.export.recording.on_click(g(self.on_export_recording, "Export failed"))
 
     # --- inputs --------------------------------------------------------------------------------
 

@@ -128,8 +128,9 @@ def test_exports_are_downloads(tab):
     names = [name for name, _ in tab.client.downloads]
     assert names == ["ghost-glass-figure.png", "ghost-glass-raw.ply", "ghost-glass-ghost.glb", "ghost-glass-layers.npz"]
     # the recording is streamed over the real websocket: tests/adversarial/test_recordings.py
-    tab._guarded(lambda e: tab.on_export_cloud("gt", e))(None)
+    tab._guarded(lambda e: tab.on_export_cloud("gt", e), "Export failed")(None)
     assert "no ground-truth depth" in tab.client.notifications[-1].body
+    assert tab.client.notifications[-1].title == "Export failed"  # not "Upload rejected"
 
 
 def test_tabs_keep_their_own_results_and_closing_frees_them(app):
@@ -144,7 +145,7 @@ def test_tabs_keep_their_own_results_and_closing_frees_them(app):
     assert [t.state.result.sample.name for t in tabs] == ["tab0", "tab1"]
     assert not np.array_equal(tabs[0].state.result.layers.rgb, tabs[1].state.result.layers.rgb)
     for t in tabs:
-        assert all(n.title != "Something went wrong" for n in t.client.notifications)
+        assert all(n.color != "red" for n in t.client.notifications)
         t.close()
         assert t.state.result is None and t.state.sample is None and not t.clouds and t.recording.closed
 
