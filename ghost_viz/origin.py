@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import http
 import logging
+import threading
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from urllib.parse import urlsplit
@@ -26,6 +27,7 @@ from urllib.parse import urlsplit
 log = logging.getLogger(__name__)
 
 LOOPBACK_NAMES = ("127.0.0.1", "localhost", "[::1]")
+_PATCHING = threading.Lock()  # two servers built at once must not undo each other's wrapper
 
 
 def normalise_origin(origin: str) -> str:
@@ -77,7 +79,7 @@ def guard_handshakes(policy: OriginPolicy) -> Iterator[None]:
     """Within this block, websocket servers that get started refuse handshakes that ``policy`` does not allow."""
     import websockets.asyncio.server as ws_server
 
-    serve = ws_server.serve
+    serve = None  # the original, read under the lock
 
     def guarded_serve(handler, *args, process_request=None, **kwargs):
         def check(connection, request):
@@ -93,8 +95,10 @@ def guard_handshakes(policy: OriginPolicy) -> Iterator[None]:
 
         return serve(handler, *args, process_request=check, **kwargs)
 
-    ws_server.serve = guarded_serve
-    try:
-        yield
-    finally:
-        ws_server.serve = serve
+    with _PATCHING:
+        serve = ws_server.serve
+        ws_server.serve = guarded_serve
+        try:
+            yield
+        finally:
+            ws_server.serve = serve
