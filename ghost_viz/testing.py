@@ -29,6 +29,7 @@ CHROMIUM_FLAGS = [
 # Fraction of the 3D canvas that is drawn (not the white background), sampled every 4th pixel.
 CANVAS_DRAWN_JS = """() => {
   const c = [...document.querySelectorAll('canvas')].sort((a, b) => b.width*b.height - a.width*a.height)[0];
+  if (!c) return 0;  // the page has not built its 3D view yet
   const t = document.createElement('canvas'); t.width = c.width; t.height = c.height;
   const g = t.getContext('2d'); g.drawImage(c, 0, 0);
   const d = g.getImageData(0, 0, c.width, c.height).data;
@@ -42,6 +43,7 @@ CANVAS_DRAWN_JS = """() => {
 # clouds are drawn, and lets a benchmark time when they reached the screen.
 CANVAS_SIGNATURE_JS = """() => {
   const c = [...document.querySelectorAll('canvas')].sort((a, b) => b.width*b.height - a.width*a.height)[0];
+  if (!c) return 0;  // the page has not built its 3D view yet
   const t = document.createElement('canvas'); t.width = c.width; t.height = c.height;
   const g = t.getContext('2d'); g.drawImage(c, 0, 0);
   const d = g.getImageData(0, 0, c.width, c.height).data;
