@@ -26,7 +26,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 import rerun as rr
 import rerun.blueprint as rrb
 
@@ -140,7 +139,6 @@ class TabRecording:
             self.marker.unlink(missing_ok=True)
         except Exception:  # closing a tab must never raise
             log.exception("closing %s failed", self.path)
-
 
     def snapshot(self, folder: Path, *, timeout: float = 300.0) -> Path:
         """A copy of the recording so far, with its footer (``rerun rrd merge``), written in ``folder``."""

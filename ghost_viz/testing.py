@@ -26,27 +26,25 @@ CHROMIUM_FLAGS = [
 ]  # fmt: skip
 
 
-# Fraction of the 3D canvas that is drawn (not the white background), sampled every 4th pixel.
-CANVAS_DRAWN_JS = """() => {
+# The largest canvas's pixels as RGBA bytes in ``d`` (0 is returned while the page has no 3D view yet).
+_CANVAS_PIXELS_JS = """
   const c = [...document.querySelectorAll('canvas')].sort((a, b) => b.width*b.height - a.width*a.height)[0];
-  if (!c) return 0;  // the page has not built its 3D view yet
+  if (!c) return 0;
   const t = document.createElement('canvas'); t.width = c.width; t.height = c.height;
   const g = t.getContext('2d'); g.drawImage(c, 0, 0);
   const d = g.getImageData(0, 0, c.width, c.height).data;
+"""
+
+# Fraction of the 3D canvas that is drawn (not the white background), sampled every 4th pixel.
+CANVAS_DRAWN_JS = "() => {" + _CANVAS_PIXELS_JS + """
   let drawn = 0;
   for (let i = 0; i < d.length; i += 16) if (d[i+3] > 0 && (d[i] < 235 || d[i+1] < 235 || d[i+2] < 235)) drawn++;
   return drawn / (d.length / 16);
 }"""
 
-
 # A cheap fingerprint of the 3D canvas (every 64th pixel summed with its index): it changes when new
 # clouds are drawn, and lets a benchmark time when they reached the screen.
-CANVAS_SIGNATURE_JS = """() => {
-  const c = [...document.querySelectorAll('canvas')].sort((a, b) => b.width*b.height - a.width*a.height)[0];
-  if (!c) return 0;  // the page has not built its 3D view yet
-  const t = document.createElement('canvas'); t.width = c.width; t.height = c.height;
-  const g = t.getContext('2d'); g.drawImage(c, 0, 0);
-  const d = g.getImageData(0, 0, c.width, c.height).data;
+CANVAS_SIGNATURE_JS = "() => {" + _CANVAS_PIXELS_JS + """
   let sum = 0;
   for (let i = 0; i < d.length; i += 256) sum = (sum + d[i] * (i % 9973) + d[i+1]) % 1000000007;
   return sum;
