@@ -5,7 +5,7 @@ ground-truth clouds a camera (``world/<cloud>/camera``: a Pinhole with the run's
 RDF frame) holding its image and its full-resolution depth as a DepthImage (uint16 millimetres, which
 rerun back-projects itself), plus the back-projected points thinned to ``RECORDING_POINTS``; the
 metrics as scalars and as a markdown table. The default blueprint puts the 3D views side by side above
-the layer strip. A 640x480 run adds about 3 MB.
+the layer strip. A 640x480 run adds 2-3 MB.
 
 A tab's recording stops growing at ``MAX_RECORDING_BYTES``; the tab says so once (``log_run``
 returns False from then on), and reloading the tab starts a new one.
@@ -38,7 +38,7 @@ from ghost_viz.state import CLOUD_TITLES, CLOUDS, RunResult
 log = logging.getLogger(__name__)
 
 RECORDING_POINTS = 20_000  # per cloud; the DepthImage beside it keeps every pixel
-MAX_RECORDING_BYTES = 256 * 2**20  # per tab: about 80 runs of a 640x480 photo
+MAX_RECORDING_BYTES = 256 * 2**20  # per tab: about 100 runs of a 640x480 photo
 OPEN_SUFFIX = ".open"
 
 LAYER_TITLES = {
