@@ -94,9 +94,10 @@ def test_a_huge_photo_is_shrunk_before_it_becomes_float(served, huge_webp):
             before = served.rss_mb()
             tab.upload(tab.upload_button("Upload photo"), "huge.webp", huge_webp)
             assert tab.notification("Done", timeout=100)
-            # the decode holds 147 MB of uint8 and OpenCV's buffer (about 300 MB), the run at 1280x1280 about
-            # 120 MB; one float32 copy at 7000x7000 would be 588 MB more (this upload cost 1.5 GB before)
-            assert served.peak_mb() - before < 500, served.peak_mb() - before
+            # the decode holds 147 MB of uint8 and OpenCV's buffer (about 300 MB), the run at 1280x1280 and
+            # the result the tab keeps 150-250 MB; one float32 copy at 7000x7000 would be 588 MB more (this
+            # upload cost 1.5 GB before)
+            assert served.peak_mb() - before < 600, served.peak_mb() - before
         finally:
             tab.close()
 
@@ -116,28 +117,51 @@ def test_a_large_exr_photo_costs_its_float32_copy_once(served, tmp_path):
             before = served.rss_mb()
             tab.upload(tab.upload_button("Upload photo"), "big.exr", (tmp_path / "big.exr").read_bytes())
             assert tab.notification("Done", timeout=100)
-            # OpenEXR's planes and one float32 array (about 300 MB); each further full-size copy is 192 MB
-            assert served.peak_mb() - before < 500, served.peak_mb() - before
+            # OpenEXR's planes and one float32 array (about 300 MB) and the run and its kept result (150-250
+            # MB); the concatenation and conversion this replaced held two more full-size copies (288 MB)
+            assert served.peak_mb() - before < 600, served.peak_mb() - before
         finally:
             tab.close()
 
 
-def test_concurrent_huge_uploads_hold_one_decode_at_a_time(served, huge_webp):
-    with wall_clock(240):
-        tabs = [served.tab() for _ in range(3)]
+def test_uploads_from_many_tabs_are_decoded_one_at_a_time(monkeypatch, tmp_path, huge_webp):
+    """Whatever the number of tabs uploading at once, one decode holds its memory at a time: the real
+    decoder, watched for overlap, behind the tabs' real upload handlers."""
+    from ghost_viz import tab as tab_module
+    from ghost_viz.app import GhostVizApp
+    from ghost_viz.tab import Tab
+    from ghost_viz.testing import FakeClient, random_engine, set_upload
+
+    active, overlap, lock = [0], [0], threading.Lock()
+
+    def watched(data, name, *args, **kwargs):
+        with lock:
+            active[0] += 1
+            overlap[0] = max(overlap[0], active[0])
         try:
-            served.reset_peak()
-            before = served.rss_mb()
-            buttons = [tab.upload_button("Upload photo") for tab in tabs]
-            senders = [threading.Thread(target=tab.upload, args=(button, f"huge{i}.webp", huge_webp))
-                       for i, (tab, button) in enumerate(zip(tabs, buttons))]
-            for sender in senders:
-                sender.start()
-            for sender in senders:
-                sender.join()
-            for tab in tabs:
-                assert tab.notification("Done", timeout=200)
-            assert served.peak_mb() - before < 650, served.peak_mb() - before  # three decodes at once: 900 MB
+            return decode(data, name, *args, **kwargs)
         finally:
-            for tab in tabs:
-                tab.close()
+            with lock:
+                active[0] -= 1
+
+    decode = tab_module.decode_image
+    monkeypatch.setattr(tab_module, "decode_image", watched)
+    app = GhostVizApp(random_engine(tmp_path / "weights"), port=0, session_dir=tmp_path / "s", preload=False)
+    try:
+        tabs = [Tab(app, FakeClient(app.server, client_id=300 + i)) for i in range(3)]
+        for i, tab in enumerate(tabs):
+            set_upload(tab.panels.input.photo, f"huge{i}.webp", huge_webp)
+        with wall_clock(240):
+            threads = [threading.Thread(target=tab._guarded(tab.on_photo), args=(None,)) for tab in tabs]
+            for thread in threads:
+                thread.start()
+            for thread in threads:
+                thread.join()
+        assert overlap[0] == 1
+        assert all(tab.state.result is not None and tab.state.result.layers.input_size == (1280, 1280) for tab in tabs)
+        reading = [n for tab in tabs for n in tab.client.notifications if n.title in ("Reading", "Waiting to read")]
+        assert len(reading) == 3 and all(n.removed for n in reading)  # each tab's note went away
+        for tab in tabs:
+            tab.close()
+    finally:
+        app.stop()
