@@ -63,6 +63,7 @@ class Header(NamedTuple):
     height: int
     channels: int
     bytes_per_sample: int
+    orientation: int = 1  # EXIF's (1-8) for JPEG/WEBP: how the stored pixels are turned for display
 
     @property
     def decoded_bytes(self) -> int:
@@ -189,16 +190,9 @@ def exr_header(data: bytes, name: str) -> Header:
     return Header(*window, channels, EXR_SAMPLE_BYTES)
 
 
-def exr_size(data: bytes, name: str) -> tuple[int, int]:
-    """(W, H) from an EXR header's dataWindow."""
-    header = exr_header(data, name)
-    return header.width, header.height
-
-
 def _decode_exr(data: bytes, name: str) -> np.ndarray:
     from ghost.data.io import read_exr
 
-    check_header(exr_header(data, name), name)
     # OpenEXR reads from paths only; the temporary file never takes the upload's name.
     with tempfile.TemporaryDirectory(prefix="ghost-viz-") as folder:
         path = Path(folder) / "upload.exr"
@@ -224,17 +218,28 @@ def raster_header(data: bytes, kind: Kind, name: str) -> Header:
     except (OSError, SyntaxError, ValueError) as error:
         raise UploadError(f"{name} is not a readable {kind.upper()} image: {error}") from error
     width, height = image.size
-    return Header(width, height, max(len(image.getbands()), 3), 1)
+    return Header(width, height, max(len(image.getbands()), 3), 1, _exif_orientation(image))
 
 
-def _decode_raster(data: bytes, kind: Kind, name: str, max_side: int | None = None) -> np.ndarray:
+def read_header(data: bytes, kind: Kind, name: str) -> Header:
+    return exr_header(data, name) if kind == "exr" else raster_header(data, kind, name)
+
+
+def _decode_pixels(data: bytes, kind: Kind, name: str, header: Header | None = None,
+                   max_side: int | None = None) -> np.ndarray:
+    """Any image upload -> its decoded array, once its header (read here unless given) passes the caps."""
+    header = header or read_header(data, kind, name)
+    check_header(header, name)
+    return _decode_exr(data, name) if kind == "exr" else _decode_raster(data, kind, name, header, max_side)
+
+
+def _decode_raster(data: bytes, kind: Kind, name: str, header: Header, max_side: int | None = None) -> np.ndarray:
     """PNG/JPEG/WEBP -> uint8/uint16/float array, (H, W) or (H, W, C) in RGB(A) order, fully checked,
     turned by its EXIF orientation (JPEG, WEBP).
 
-    The header is checked (``check_header``) before any pixel is decoded. With ``max_side``, a JPEG is
-    decoded at the smallest DCT scale (1/2, 1/4, 1/8) that keeps its longer side at least that long.
+    With ``max_side``, a JPEG is decoded at the smallest DCT scale (1/2, 1/4, 1/8) that keeps its longer
+    side at least that long.
     """
-    check_header(raster_header(data, kind, name), name)
     if kind in ("png", "webp"):
         # OpenCV keeps 16-bit colour, which Pillow clips to 8 bits, and decodes a WEBP into one buffer
         # of its size (Pillow holds four times as much while it decodes one). None means a broken file.
@@ -245,7 +250,7 @@ def _decode_raster(data: bytes, kind: Kind, name: str, max_side: int | None = No
             raise UploadError(f"{name} is not a readable {kind.upper()} image")
         if raw.ndim == 3 and raw.shape[2] in (3, 4):  # BGR(A) -> RGB(A), in place: no second full-size copy
             cv2.cvtColor(raw, cv2.COLOR_BGR2RGB if raw.shape[2] == 3 else cv2.COLOR_BGRA2RGBA, dst=raw)
-        return _orient(raw, _exif_orientation(data)) if kind == "webp" else raw
+        return _orient(raw, header.orientation) if kind == "webp" else raw
     from PIL import Image, ImageOps
 
     try:
@@ -265,12 +270,10 @@ def _decode_raster(data: bytes, kind: Kind, name: str, max_side: int | None = No
     return np.asarray(image)
 
 
-def _exif_orientation(data: bytes) -> int:
-    """The EXIF orientation tag (1-8) a phone wrote, 1 when there is none (read from the header only)."""
-    from PIL import Image
-
+def _exif_orientation(image) -> int:
+    """The EXIF orientation tag (1-8) a phone wrote in a lazily opened Pillow image, 1 when there is none."""
     try:
-        return int(Image.open(io.BytesIO(data)).getexif().get(0x0112, 1))
+        return int(image.getexif().get(0x0112, 1))
     except Exception:  # a broken EXIF block leaves the photo as stored
         return 1
 
@@ -346,20 +349,21 @@ def decode_image(data: bytes, name: str, max_side: int = MAX_WORK_SIDE) -> Photo
     """
     check_size(data, name)
     kind = _kind(data, name, ("png", "jpeg", "webp", "exr"))
-    header = exr_header(data, name) if kind == "exr" else raster_header(data, kind, name)
+    header = read_header(data, kind, name)
     check_photo_shape(header.width, header.height, name)
     notes: list[str] = []
     if kind == "exr":
-        linear = _shrink(_decode_exr(data, name), max_side)  # every channel: a slice would be copied first
+        # every channel is shrunk: slicing off the extra ones first would copy the full-size array
+        linear = _shrink(_decode_pixels(data, kind, name, header), max_side)
         original = (header.height, header.width)
         if linear.ndim == 3 and linear.shape[2] > 3:
             linear = linear[..., :3]
         rgb = _to_rgb(_linear_to_srgb(linear), name)
         notes.append("EXR read as linear light and converted to sRGB")
     else:
-        raw = _decode_raster(data, kind, name, max_side)
-        original = (header.height, header.width) if (raw.shape[0] >= raw.shape[1]) == (header.height >= header.width) \
-            else (header.width, header.height)  # EXIF turned it a quarter
+        raw = _decode_pixels(data, kind, name, header, max_side)
+        turned = (raw.shape[0] >= raw.shape[1]) != (header.height >= header.width)  # EXIF turned it a quarter
+        original = (header.width, header.height) if turned else (header.height, header.width)
         rgb = _to_rgb(_shrink(raw, max_side), name)
     if rgb.shape[:2] != tuple(original):
         notes.append(f"{original[1]}x{original[0]} photo shrunk to {rgb.shape[1]}x{rgb.shape[0]} for the models")
@@ -370,7 +374,7 @@ def decode_mask(data: bytes, name: str) -> np.ndarray:
     """A mask upload -> bool (H, W): True where any colour channel is non-zero."""
     check_size(data, name)
     kind = _kind(data, name, ("png", "jpeg", "webp", "exr"))
-    raw = _decode_exr(data, name) if kind == "exr" else _decode_raster(data, kind, name)
+    raw = _decode_pixels(data, kind, name)
     if raw.ndim == 3:
         raw = raw[..., :3] if raw.shape[2] >= 3 else raw[..., :1]
         return np.any(raw > (127 if kind == "jpeg" else 0), axis=2)
@@ -408,11 +412,10 @@ def decode_depth(data: bytes, name: str) -> np.ndarray:
     kind = _kind(data, name, ("npy", "exr", "png"))
     if kind == "npy":
         depth = np.squeeze(_load_npy(data, name))
-    elif kind == "exr":
-        depth = _decode_exr(data, name)
-        depth = depth if depth.ndim == 2 else depth[..., 0]
     else:
-        depth = _decode_raster(data, "png", name)
+        depth = _decode_pixels(data, kind, name)
+        if kind == "exr" and depth.ndim == 3:
+            depth = depth[..., 0]
     try:  # the library's rules for depth files, reported to the person who sent this one
         if kind == "png":
             depth = depth_from_png16(depth, name)

@@ -74,7 +74,7 @@ def test_exr_photo_is_tone_mapped(tmp_path):
     assert rgb.shape == (18, 24, 3)
     np.testing.assert_allclose(rgb, 1.055 * 0.5 ** (1 / 2.4) - 0.055, atol=1e-3)  # sRGB of linear 0.5
     assert any("sRGB" in n for n in notes)
-    assert inputs.exr_size(path.read_bytes(), "grey.exr") == (24, 18)
+    assert inputs.exr_header(path.read_bytes(), "grey.exr")[:2] == (24, 18)
 
 
 @pytest.mark.parametrize(
