@@ -25,12 +25,9 @@ import argparse
 import json
 import os
 import re
-import socket
 import statistics
-import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -44,8 +41,9 @@ from ghost_viz.testing import (  # noqa: E402
     CANVAS_SIGNATURE_JS,
     CHROMIUM,
     CHROMIUM_FLAGS,
+    ServedApp,
     close_webgl_warning,
-    wait_http,
+    serve,
 )
 
 SHARED = Path(os.environ.get("GHOST_SHARED_DATA", ROOT.parent / "shared" / "data"))
@@ -58,63 +56,19 @@ STAGE_ORDER = ("decode", "queue", "backbone", "transdino", "transdecomp", "dafne
                "depth_ghost", "metrics", "clouds")  # fmt: skip
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def _runs(server: ServedApp) -> list[dict]:
+    """Every run the server has logged as shown: tab, run, (H, W) and its timings."""
+    return [{"tab": int(m[1]), "run": int(m[2]), "size": (int(m[4]), int(m[3])), "timings": json.loads(m[5])}
+            for m in SHOWN.finditer(server.log())]
 
 
-class Server:
-    """``ghost-viz`` in a subprocess; its log lines are collected by a reader thread."""
-
-    def __init__(self, flags: list[str], session_dir: Path) -> None:
-        self.port = _free_port()
-        command = [sys.executable, "-m", "ghost_viz.app", "--port", str(self.port), "--session-dir", str(session_dir), *flags]
-        env = dict(os.environ, PYTHONPATH=str(ROOT))
-        self.process = subprocess.Popen(command, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        self.lines: list[str] = []
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
-        deadline = time.time() + 300
-        while not any("GHOST-Viz: http://" in line for line in self.lines):
-            if self.process.poll() is not None or time.time() > deadline:
-                raise RuntimeError("ghost-viz did not start:\n" + "".join(self.lines[-30:]))
-            time.sleep(0.2)
-        self.url = f"http://127.0.0.1:{self.port}/"
-        wait_http(self.url)
-
-    def _read(self) -> None:
-        for line in self.process.stdout:
-            self.lines.append(line)
-
-    def runs(self) -> list[dict]:
-        out = []
-        for line in list(self.lines):
-            m = SHOWN.search(line)
-            if m:
-                out.append({"tab": int(m[1]), "run": int(m[2]), "size": (int(m[4]), int(m[3])), "timings": json.loads(m[5])})
-        return out
-
-    def wait_runs(self, count: int, timeout: float = 600) -> list[dict]:
-        deadline = time.time() + timeout
-        while len(self.runs()) < count:
-            if time.time() > deadline or self.process.poll() is not None:
-                raise RuntimeError(f"expected {count} runs, saw {len(self.runs())}:\n" + "".join(self.lines[-20:]))
-            time.sleep(0.2)
-        return self.runs()
-
-    def peak_rss_mb(self) -> tuple[float, float]:
-        status = Path(f"/proc/{self.process.pid}/status").read_text()
-        fields = dict(line.split(":", 1) for line in status.splitlines() if ":" in line)
-        values = {k: int(fields[k].split()[0]) / 1024 for k in ("VmHWM", "VmRSS")}
-        return values["VmHWM"], values["VmRSS"]
-
-    def stop(self) -> None:
-        self.process.terminate()
-        try:
-            self.process.wait(20)
-        except subprocess.TimeoutExpired:
-            self.process.kill()
+def _wait_runs(server: ServedApp, count: int, timeout: float = 600) -> list[dict]:
+    deadline = time.time() + timeout
+    while len(_runs(server)) < count:
+        if time.time() > deadline or not server.alive():
+            raise RuntimeError(f"expected {count} runs, saw {len(_runs(server))}:\n" + server.log()[-3000:])
+        time.sleep(0.2)
+    return _runs(server)
 
 
 def _photo(path: Path, size: tuple[int, int], out: Path, variant: int = 0) -> Path:
@@ -149,7 +103,7 @@ def main() -> int:
         flags = ["--data", str(CLEARGRASP)] if CLEARGRASP.is_dir() else []
         small = [_photo(PHOTOS[i % len(PHOTOS)], (640, 480), tmp / f"small{i}.jpg", variant=i) for i in range(args.repeats)]
         large = [_photo(p, (1280, 720), tmp / f"large{i}.jpg") for i, p in enumerate(PHOTOS)]
-        server = Server(flags, tmp / "sessions")
+        server = serve(tmp / "latency", *flags)
         try:
             with sync_playwright() as p:
                 browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_FLAGS)
@@ -164,22 +118,22 @@ def main() -> int:
                     return page
 
                 first = open_tab()
-                server.wait_runs(1)  # the start-up sample, shown on connect
+                _wait_runs(server, 1)  # the start-up sample, shown on connect
                 if args.screenshots:
                     _screenshots(first, args.screenshots)
                 for i in range(args.repeats):
                     _upload(first, small[i])
-                    server.wait_runs(2 + i)
-                latency = [r for r in server.runs() if "to_clouds" in r["timings"] and r["size"] == (480, 640)]
-                done = len(server.runs())
+                    _wait_runs(server, 2 + i)
+                latency = [r for r in _runs(server) if "to_clouds" in r["timings"] and r["size"] == (480, 640)]
+                done = len(_runs(server))
                 for _ in range(3):
                     open_tab()
-                server.wait_runs(done + 3)  # each new tab shows the start-up sample
-                done = len(server.runs())
+                _wait_runs(server, done + 3)  # each new tab shows the start-up sample
+                done = len(_runs(server))
                 for i, page in enumerate(pages):
                     _upload(page, large[i % 2])
-                server.wait_runs(done + 4)
-                peak, current = server.peak_rss_mb()
+                _wait_runs(server, done + 4)
+                peak, current = server.peak_mb(), server.rss_mb()
                 browser.close()
         finally:
             server.stop()
@@ -223,7 +177,7 @@ def _browser_cost(flags: list[str], tmp: Path, photo: Path, tabs: int) -> dict[s
     """Seconds to clouds on the canvas, measured in the page (see the module docstring, point 3)."""
     from playwright.sync_api import sync_playwright
 
-    server = Server(flags, tmp / f"sessions-{flags[-1]}")
+    server = serve(tmp / f"budget-{flags[-1]}", *flags)
     try:
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_FLAGS)
@@ -248,10 +202,10 @@ def _browser_cost(flags: list[str], tmp: Path, photo: Path, tabs: int) -> dict[s
             for page in pages:
                 page.context.close()
             time.sleep(2)  # the closed tabs' runs leave the queue
-            before, runs = first.evaluate(f"({CANVAS_SIGNATURE_JS})"), len(server.runs())
+            before, runs = first.evaluate(f"({CANVAS_SIGNATURE_JS})"), len(_runs(server))
             start = time.time()
             _upload(first, photo)
-            server.wait_runs(runs + 1)
+            _wait_runs(server, runs + 1)
             while first.evaluate(f"({CANVAS_SIGNATURE_JS})") == before:
                 if time.time() > start + 600:
                     raise TimeoutError("the upload's clouds never reached the canvas")

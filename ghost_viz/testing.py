@@ -7,6 +7,11 @@ cost of the real models, so tests and timings stay honest about everything but t
 from __future__ import annotations
 
 import contextlib
+import os
+import re
+import signal
+import subprocess
+import sys
 import time
 import urllib.request
 from dataclasses import dataclass, field
@@ -142,6 +147,85 @@ def wait_http(url: str, timeout: float = 15.0) -> None:
             if time.time() > deadline:
                 raise TimeoutError(f"{url} never answered") from error
             time.sleep(0.1)
+
+
+def _status_kib(pid: int, field: str) -> int:
+    text = Path(f"/proc/{pid}/status").read_text()
+    return int(re.search(rf"^{field}:\s+(\d+) kB", text, re.M).group(1))
+
+
+@dataclass
+class ServedApp:
+    """``ghost-viz`` running in its own process."""
+
+    process: subprocess.Popen
+    port: int
+    session_dir: Path
+    log_path: Path
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}/"
+
+    def rss_mb(self) -> float:
+        return _status_kib(self.process.pid, "VmRSS") / 1024
+
+    def reset_peak(self) -> None:
+        Path(f"/proc/{self.process.pid}/clear_refs").write_text("5")
+
+    def peak_mb(self) -> float:
+        return _status_kib(self.process.pid, "VmHWM") / 1024
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace")
+
+    def client(self, **kw) -> WireClient:
+        return WireClient(self.port, **kw)
+
+    def tab(self, **kw) -> WireClient:
+        """A connected tab, ready: its GUI wired and the start-up sample's clouds drawn (after the wiring)."""
+        client = self.client(**kw)
+        client.send_camera()
+        client.upload_button("Upload photo")
+        client.wait_for(lambda m: m.get("type") == "PointCloudMessage", timeout=60)
+        return client
+
+    def alive(self) -> bool:
+        return self.process.poll() is None
+
+    def stop(self, sig: int = signal.SIGTERM) -> None:
+        if self.alive():
+            self.process.send_signal(sig)
+            try:
+                self.process.wait(30)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait(10)
+
+
+def serve(folder: Path, *args: str, threads: int | None = None, timeout: float = 300.0) -> ServedApp:
+    """Start ``python -m ghost_viz.app --port 0 ARGS`` (log in ``folder/server.log``, recordings in
+    ``folder/sessions``, ``threads`` torch threads or torch's choice) and wait until it serves."""
+    folder.mkdir(parents=True, exist_ok=True)
+    log_path = folder / "server.log"
+    session_dir = folder / "sessions"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", **({"OMP_NUM_THREADS": str(threads)} if threads else {})}
+    with log_path.open("wb") as log_file:
+        process = subprocess.Popen(
+            [sys.executable, "-m", "ghost_viz.app", "--port", "0", "--session-dir", str(session_dir), *args],
+            stdout=log_file, stderr=subprocess.STDOUT, env=env)
+    deadline = time.monotonic() + timeout
+    while True:
+        found = re.search(r"GHOST-Viz: http://[^:]+:(\d+)/", log_path.read_text(errors="replace"))
+        if found:
+            break
+        if process.poll() is not None or time.monotonic() > deadline:
+            process.kill()
+            raise RuntimeError(f"ghost-viz did not start:\n{log_path.read_text(errors='replace')[-3000:]}")
+        time.sleep(0.2)
+    app = ServedApp(process, int(found.group(1)), session_dir, log_path)
+    wait_http(app.url)
+    return app
 
 
 def _size_binary_placeholders(value: Any, lengths) -> None:

@@ -40,7 +40,7 @@ def test_the_page_itself_is_served_to_anyone(served):
 
 
 def test_allow_origin_adds_a_page(tmp_path):
-    app = serve(tmp_path, "--allow-origin", "http://Tunnel.example:9000/")
+    app = serve(tmp_path, "--allow-origin", "http://Tunnel.example:9000/", threads=1)
     try:
         with wall_clock(60):
             app.tab(origin="http://tunnel.example:9000").close()

@@ -34,7 +34,7 @@ def _run(tab, photo_button: str, seed: int, size=(480, 640)) -> None:
 
 
 def test_a_run_adds_a_few_mb_and_the_cap_stops_the_growth(tmp_path):
-    app = serve(tmp_path, "--max-recording-mb", "12")
+    app = serve(tmp_path, "--max-recording-mb", "12", threads=1)
     try:
         with wall_clock(240):
             tab = app.tab()
@@ -59,7 +59,7 @@ def test_a_run_adds_a_few_mb_and_the_cap_stops_the_growth(tmp_path):
 
 
 def test_the_export_streams_a_verifiable_copy_from_disk(tmp_path):
-    app = serve(tmp_path)
+    app = serve(tmp_path, threads=1)
     try:
         with wall_clock(400):
             tab = app.tab()
@@ -83,7 +83,7 @@ def test_the_export_streams_a_verifiable_copy_from_disk(tmp_path):
 
 
 def test_recordings_left_open_by_kill_9_are_repaired_when_the_app_starts(tmp_path):
-    app = serve(tmp_path)
+    app = serve(tmp_path, threads=1)
     tab = app.tab()
     _run(tab, tab.upload_button("Upload photo"), 0)
     (recording,) = app.session_dir.glob("*.rrd")
@@ -91,7 +91,7 @@ def test_recordings_left_open_by_kill_9_are_repaired_when_the_app_starts(tmp_pat
     size = recording.stat().st_size
     assert _verify(recording).returncode != 0  # rerun writes its footer on a clean close only
     assert (recording.parent / (recording.name + ".open")).is_file()
-    again = serve(tmp_path)
+    again = serve(tmp_path, threads=1)
     try:
         assert _verify(recording).returncode == 0
         assert recording.stat().st_size >= size  # the data before the kill is kept
