@@ -8,10 +8,12 @@ Layout::
                                     optionally "mask_size" [H, W], TransDINO's own, and "mirror_mask"
                                     (true: average TransDINO with its mirrored run) and "mask_threshold"
                                     (default 0.5), all read by GhostPipeline
-    DIR/backbone.safetensors        the lite backbone (absent for DINOv3, which lives in its own HF folder)
+    DIR/backbone.safetensors        the lite or EfficientNet-Lite backbone (absent for DINOv3, which
+                                    lives in its own HF folder)
     DIR/transdino.safetensors  DIR/transdecomp.safetensors  DIR/dafnet.safetensors  DIR/geosemtransnet.safetensors
 
-The backbone entry is ``{"kind": "lite", "dim": ..., "widths": [...]}`` or ``{"kind": "dinov3", "path":
+The backbone entry is ``{"kind": "lite", "dim": ..., "widths": [...]}``, ``{"kind": "efficientnet-lite",
+"variant": "efficientnet-lite0"}`` (ImageNet's weights, frozen, stored in DIR) or ``{"kind": "dinov3", "path":
 "dinov3"}`` (a transformers directory; relative paths are resolved against DIR). Provenance records
 whether the weights were trained, on what, for how many steps, with which seed: every output made from
 untrained weights says so.
@@ -30,7 +32,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from ghost.backbones import LiteBackbone, load_dinov3
+from ghost.backbones import EfficientNetLiteBackbone, LiteBackbone, load_dinov3
 from ghost.models.registry import NETWORKS, build_network, preset_config
 
 FORMAT_VERSION = 1
@@ -71,13 +73,14 @@ def save_module(module: nn.Module, path: Path, *, dtype: torch.dtype | None = No
 
 
 def load_module(
-    module: nn.Module, path: Path, expected_sha256: str | None = None, *, grown: tuple[str, ...] = ()
+    module: nn.Module, path: Path, expected_sha256: str | None = None, *, keep_init: tuple[str, ...] = ()
 ) -> nn.Module:
     """Load safetensors weights into ``module``, checking the hash, every key and every shape.
 
-    ``grown`` names submodules that the file may lack because ``module`` is the saved network with
-    those blocks added (fine-tuning a grown network): they keep their initialisation. Every other
-    tensor must be in the file.
+    ``keep_init`` names submodules that keep their initialisation when fine-tuning: blocks added to
+    the saved network (which the file lacks), or the blocks that read a backbone other than the one
+    the file was trained on (whose tensors in the file are ignored). Every other tensor must be in
+    the file, with its shape.
     """
     if not path.is_file():
         raise CheckpointError(f"missing weights file {path}")
@@ -91,8 +94,9 @@ def load_module(
     except (SafetensorError, OSError) as error:
         raise CheckpointError(f"{path} is not a readable safetensors file: {error}") from error
     own = module.state_dict()
-    grown_prefixes = tuple(f"{name}." for name in grown)
-    missing = sorted(k for k in set(own) - set(tensors) if not k.startswith(grown_prefixes))
+    kept = tuple(f"{name}." for name in keep_init)
+    tensors = {k: v for k, v in tensors.items() if not k.startswith(kept)}
+    missing = sorted(k for k in set(own) - set(tensors) if not k.startswith(kept))
     unexpected = sorted(set(tensors) - set(own))
     if missing or unexpected:
         raise CheckpointError(
@@ -105,13 +109,21 @@ def load_module(
                 f"{path}: tensor {key!r} has shape {tuple(value.shape)}, the network expects "
                 f"{tuple(own[key].shape)} (was the manifest's config edited?)"
             )
-    module.load_state_dict({k: v.to(own[k].dtype) for k, v in tensors.items()}, strict=not grown)
+    module.load_state_dict({k: v.to(own[k].dtype) for k, v in tensors.items()}, strict=not keep_init)
     return module
 
 
+def stores_backbone(spec: dict[str, Any]) -> bool:
+    """Whether the backbone's weights live in the weights directory (all but DINOv3's)."""
+    return spec["kind"] != "dinov3"
+
+
 def build_backbone(spec: dict[str, Any], root: Path) -> nn.Module:
+    """The backbone a manifest entry describes; the lite and EfficientNet-Lite ones with empty weights."""
     if spec["kind"] == "lite":
         return LiteBackbone(dim=spec["dim"], widths=tuple(spec["widths"]))
+    if spec["kind"] == "efficientnet-lite":
+        return EfficientNetLiteBackbone.empty(spec["variant"])
     if spec["kind"] == "dinov3":
         path = Path(spec["path"])
         return load_dinov3(path if path.is_absolute() else root / path)
@@ -160,7 +172,7 @@ def load_backbone(root: Path, manifest: dict[str, Any], spec: dict[str, Any] | N
     """The backbone of a weights directory (``spec`` overrides the manifest's), in eval mode."""
     spec = dict(manifest["backbone"]) if spec is None else spec
     backbone = build_backbone(spec, root)
-    if spec["kind"] == "lite":
+    if stores_backbone(spec):
         load_module(backbone, root / BACKBONE_FILE, manifest.get("sha256", {}).get(BACKBONE_FILE))
     return backbone.eval()
 
@@ -204,8 +216,8 @@ def save_stages(
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     hashes = {}
-    if backbone_spec["kind"] == "lite":
-        assert backbone is not None, "the lite backbone's weights belong in the checkpoint"
+    if stores_backbone(backbone_spec):
+        assert backbone is not None, f"the {backbone_spec['kind']} backbone's weights belong in the checkpoint"
         hashes[BACKBONE_FILE] = save_module(backbone, root / BACKBONE_FILE, dtype=dtype)
     stages = {}
     for name in NETWORKS:

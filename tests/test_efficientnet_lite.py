@@ -218,3 +218,25 @@ def test_batch_norms_fold_into_the_blocks(classifier):
     rgb = torch.rand(2, 3, 64, 96)
     with torch.no_grad():
         torch.testing.assert_close(folded(rgb), classifier(rgb), atol=1e-3, rtol=1e-3)
+
+
+def test_the_imagenet_backbone_is_frozen_and_gives_four_stage_outputs_on_the_patch_grid(converted):
+    """EfficientNetLiteBackbone in DINOv3's role: its layers are the last four stages' outputs (the
+    stride-32 ones resized to the /16 grid), `patch` the last; nothing trains, BatchNorm stays in eval."""
+    from ghost.backbones import EfficientNetLiteBackbone
+
+    backbone = EfficientNetLiteBackbone.imagenet(converted).train()
+    assert backbone.layer_dims == (80, 112, 192, 320) and backbone.dim == 320
+    assert not any(p.requires_grad for p in backbone.parameters())
+    assert not any(m.training for m in backbone.encoder.modules())
+
+    rgb = torch.rand(1, 3, 200, 264, requires_grad=True)  # padded to 208x272: a 13x17 grid
+    features = backbone(rgb)
+    assert features.layer_dims == (80, 112, 192, 320) and features.patch is features.layers[-1]
+    assert all(grid.shape[-2:] == (13, 17) for grid in features.layers)
+    assert not features.patch.requires_grad
+    encoder = load_efficientnet_lite(converted)
+    padded = F.pad(rgb.detach(), (0, 8, 0, 8), mode="replicate")
+    with torch.no_grad():
+        stride16 = encoder.pyramid(padded, (16,))[0]
+    torch.testing.assert_close(features.layers[1], stride16)

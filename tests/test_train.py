@@ -233,11 +233,12 @@ def test_transdino_grows_an_image_guided_refinement_from_the_shipped_weights():
 def test_background_negatives_show_some_frames_as_their_empty_background(frames):
     """`--background-negatives 0.5`: about half the frames of a batch become their glass-free
     background, cropped and coloured exactly like the frame, with an empty mask; the rest are untouched."""
-    from ghost.train.stages import StageTask, TransDINOTask
+    from ghost.train.stages import TransDINOTask
 
     task = TransDINOTask(frames, frames, SIZE, upstream={}, min_crop=0.8, background_negatives=0.5)
     indices = torch.tensor([0, 1, 2, 3] * 4)
-    plain = StageTask.batch(task, indices, torch.Generator().manual_seed(3))  # the same crops and colours
+    without = TransDINOTask(frames, frames, SIZE, upstream={}, min_crop=0.8)
+    plain = without.batch(indices, torch.Generator().manual_seed(3))  # the same crops and colours
     shown = task.batch(indices, torch.Generator().manual_seed(3))
 
     empty = shown["mask"].flatten(1).amax(1) == 0
@@ -311,3 +312,84 @@ def test_average_runs_is_the_mean_of_their_weights(frames, tmp_path):
     narrow.export(tmp_path / "narrow", {"trained": True})
     with pytest.raises(SystemExit, match="differ in architecture"):
         average_runs([tmp_path / "run0", tmp_path / "narrow"], "transdecomp", tmp_path / "bad")
+
+
+def _stage_on_imagenet_backbone_args(stage, backbone_file, size):
+    """`ghost train STAGE --backbone FILE --init W --transdecomp-run W` with W the shipped weights."""
+    import argparse
+
+    from ghost.checkpoint import DEFAULT_WEIGHTS_DIR
+
+    return argparse.Namespace(stage=stage, backbone=backbone_file, init=DEFAULT_WEIGHTS_DIR,
+                              transdecomp_run=DEFAULT_WEIGHTS_DIR, dafnet_run=None, inputs="gt", val_limit=None,
+                              size="lite", config=None, min_crop=0.75, bce_weight=1.0, resolution=size,
+                              background_negatives=0.0, blur_sigma=0.0, denoise=0.0, camera=False, max_aspect=None,
+                              opaque_weight=30.0)
+
+
+@pytest.fixture(scope="module")
+def random_efficientnet_file(tmp_path_factory):
+    """A `ghost convert`-shaped EfficientNet-Lite0 file (random weights: the plumbing is under test)."""
+    from safetensors.torch import save_file
+
+    from ghost.backbones import EfficientNetLite
+
+    path = tmp_path_factory.mktemp("imagenet") / "lite0.safetensors"
+    torch.manual_seed(0)
+    save_file(EfficientNetLite(classifier=True).state_dict(), str(path), metadata={"variant": "efficientnet-lite0"})
+    return path
+
+
+def test_stages_fine_tune_onto_the_imagenet_backbone_with_fresh_readers_of_it(frames, random_efficientnet_file):
+    """`--backbone lite0.safetensors --init assets/weights/ghost-lite`: each stage keeps every shipped
+    tensor but those of the blocks that read the backbone, which are rebuilt for its widths, and the
+    frozen backbone gets no gradient."""
+    from ghost.checkpoint import DEFAULT_WEIGHTS_DIR, load_stages
+    from ghost.models.registry import DINO_READERS
+    from ghost.train.stages import make_task
+
+    _, networks, _ = load_stages(DEFAULT_WEIGHTS_DIR)
+    size = (64, 64)
+    for stage in ("transdino", "dafnet", "geosemtransnet"):
+        task = make_task(_stage_on_imagenet_backbone_args(stage, random_efficientnet_file, size), frames, frames)
+        assert task.net.config.dino_dim == 320
+        if stage == "dafnet":
+            assert tuple(task.net.config.dino_layer_dims) == (80, 112, 192, 320)
+        shipped = networks[stage].state_dict()
+        readers = tuple(f"{block}." for block in DINO_READERS[stage])
+        for key, value in task.net.state_dict().items():
+            if key.startswith(readers):
+                continue
+            assert torch.equal(value, shipped[key]), (stage, key)
+        assert any(shipped[k].shape != v.shape for k, v in task.net.state_dict().items() if k.startswith(readers))
+        loss, _ = task.loss(torch.arange(2), torch.Generator().manual_seed(0))
+        loss.backward()
+        backbone = task.upstream.get("backbone", getattr(task, "backbone", None))
+        assert all(p.grad is None and not p.requires_grad for p in backbone.parameters())
+
+
+def test_a_pipeline_assembles_on_the_imagenet_backbone_and_refuses_mixed_backbones(frames, random_efficientnet_file,
+                                                                                   tmp_path):
+    """TransDINO, DAF-Net and GeoSemTransNet runs on the EfficientNet backbone assemble into a weights
+    directory that stores the backbone and runs; a DAF-Net of the lite backbone beside them is refused."""
+    import numpy as np
+
+    from ghost.checkpoint import DEFAULT_WEIGHTS_DIR, read_manifest
+    from ghost.pipeline import GhostPipeline
+    from ghost.train.stages import assemble, make_task
+
+    runs = {}
+    for stage in ("transdino", "dafnet", "geosemtransnet"):
+        runs[stage] = tmp_path / stage
+        runs[stage].mkdir()
+        make_task(_stage_on_imagenet_backbone_args(stage, random_efficientnet_file, (64, 64)), frames, frames).export(
+            runs[stage], {"trained": True, "steps": 0, "resolution": [192, 256]})
+    runs["transdecomp"] = DEFAULT_WEIGHTS_DIR
+    out = assemble(runs, tmp_path / "weights", fp16=True)
+    assert read_manifest(out)["backbone"] == {"kind": "efficientnet-lite", "variant": "efficientnet-lite0"}
+    pipeline = GhostPipeline.from_pretrained(out)
+    layers = pipeline(np.random.default_rng(0).random((96, 128, 3), dtype=np.float32))
+    assert layers.mask.shape == (96, 128) and np.isfinite(layers.normal).all() and np.isfinite(layers.composite).all()
+
+    with pytest.raises(SystemExit, match="dafnet .* another backbone"):
+        assemble({**runs, "dafnet": DEFAULT_WEIGHTS_DIR}, tmp_path / "mixed")

@@ -58,6 +58,9 @@ class DAFNetConfig:
     dino_dim: int = 64
     dino_layers: int = 4  # how many of the deepest DinoFeatures.layers enter the bottleneck
     dino_proj_dim: int = 16  # width of each projected DINO layer
+    # The backbone's layer widths (DinoFeatures.layer_dims) where they differ (EfficientNetLiteBackbone);
+    # None: every layer is dino_dim wide (DINOv3, LiteBackbone).
+    dino_layer_dims: tuple[int, ...] | None = None
     mmsa_widths: tuple[int, ...] = (16, 24, 48, 64)  # C_1..C_4 at strides 2, 4, 8, 16
     mmsa_blocks: tuple[int, ...] = (0, 1, 2, 2)  # residual blocks after each strided stem
     decoder_widths: tuple[int, ...] = (16, 24, 48, 64)  # F_1..F_4
@@ -204,10 +207,10 @@ class MMSA(nn.Module):
 class _DinoProjection(nn.Module):
     """Per-token LayerNorm and 1x1 projection of each DINO layer, concatenated along channels."""
 
-    def __init__(self, dino_dim: int, num_layers: int, out_dim: int) -> None:
+    def __init__(self, layer_dims: tuple[int, ...], out_dim: int) -> None:
         super().__init__()
-        self.norms = nn.ModuleList(nn.LayerNorm(dino_dim) for _ in range(num_layers))
-        self.projs = nn.ModuleList(nn.Conv2d(dino_dim, out_dim, 1) for _ in range(num_layers))
+        self.norms = nn.ModuleList(nn.LayerNorm(dim) for dim in layer_dims)
+        self.projs = nn.ModuleList(nn.Conv2d(dim, out_dim, 1) for dim in layer_dims)
 
     def forward(self, layers: tuple[torch.Tensor, ...]) -> torch.Tensor:
         out = []
@@ -237,9 +240,13 @@ class DAFNet(nn.Module):
             raise ValueError(f"DAF-Net decodes four levels; got decoder_widths={dec}")
         if config.dino_layers < 1:
             raise ValueError("dino_layers must be at least 1")
+        layer_dims = tuple(config.dino_layer_dims or (config.dino_dim,) * config.dino_layers)
+        if len(layer_dims) < config.dino_layers:
+            raise ValueError(f"dino_layers is {config.dino_layers}, but the backbone has {len(layer_dims)} layers")
+        self.dino_layer_dims = layer_dims[-config.dino_layers :]  # the ones read, deepest last
         sep, red = config.separable, config.se_reduction
         self.mmsa = MMSA(widths, tuple(config.mmsa_blocks), in_channels=6, separable=sep)
-        self.dino_proj = _DinoProjection(config.dino_dim, config.dino_layers, config.dino_proj_dim)
+        self.dino_proj = _DinoProjection(self.dino_layer_dims, config.dino_proj_dim)
         # fusion[0] is the bottleneck (level 4), then levels 3, 2, 1.
         ups = (config.dino_layers * config.dino_proj_dim, dec[3], dec[2], dec[1])
         self.fusion = nn.ModuleList(
@@ -274,7 +281,7 @@ class DAFNet(nn.Module):
             mask: (B, 1, H, W) binary mask from TransDINO.
             alpha: (B, 1, H, W) alpha matte from TransDecomp.
             foreground: (B, 1, H, W) grey foreground F from TransDecomp.
-            dino: frozen features of ``rgb``, grids of (B, dino_dim, H/16, W/16).
+            dino: frozen features of ``rgb``, grids of (B, C_k, H/16, W/16), C_k = ``dino_layer_dims``.
 
         Returns:
             normal: (B, 3, H, W) float32 unit vectors in the OpenCV camera frame.
@@ -284,10 +291,10 @@ class DAFNet(nn.Module):
         if h % PATCH_SIZE or w % PATCH_SIZE:
             raise ValueError(f"DAF-Net needs H and W divisible by {PATCH_SIZE}; got {h}x{w}")
         n = self.config.dino_layers
-        if len(dino.layers) < n or dino.dim != self.config.dino_dim:
+        if len(dino.layers) < n or dino.layer_dims[-n:] != self.dino_layer_dims:
             raise ValueError(
-                f"DAF-Net expects >= {n} DINO layers of dim {self.config.dino_dim}; "
-                f"got {len(dino.layers)} of dim {dino.dim}"
+                f"DAF-Net expects >= {n} DINO layers, the deepest {n} of widths {self.dino_layer_dims}; "
+                f"got widths {dino.layer_dims}"
             )
         x_in = torch.cat([rgb, mask, alpha, foreground], dim=1)
         c = self.mmsa(x_in)

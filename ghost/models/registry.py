@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, Literal
 
 from torch import nn
@@ -31,5 +32,20 @@ def build_network(name: str, config: Any) -> nn.Module:
     return network_class(config)
 
 
-def preset_config(name: str, size: Literal["lite", "full"], dino_dim: int) -> Any:
-    return NETWORK_CLASSES[name][0].preset(size, dino_dim)
+def preset_config(name: str, size: Literal["lite", "full"], dino_dim: int,
+                  layer_dims: tuple[int, ...] | None = None) -> Any:
+    """Stage ``name``'s preset for a backbone of ``dino_dim`` (its ``patch``) and ``layer_dims``."""
+    return dataclasses.replace(NETWORK_CLASSES[name][0].preset(size, dino_dim), **backbone_fields(name, dino_dim, layer_dims))
+
+
+def backbone_fields(name: str, dino_dim: int, layer_dims: tuple[int, ...] | None = None) -> dict[str, Any]:
+    """The config fields of stage ``name`` that its backbone fixes, not the architecture's choice:
+    fine-tuning onto another backbone changes them and re-initialises ``DINO_READERS``."""
+    fields = {f.name for f in dataclasses.fields(NETWORK_CLASSES[name][0])}
+    uniform = layer_dims is None or set(layer_dims) == {dino_dim}
+    values = {"dino_dim": dino_dim, "dino_layer_dims": None if uniform else tuple(layer_dims)}
+    return {key: value for key, value in values.items() if key in fields}
+
+
+# The submodules of each stage that read the backbone's features directly.
+DINO_READERS = {"transdino": ("semantic_encoder",), "dafnet": ("dino_proj",), "geosemtransnet": ("psi",), "transdecomp": ()}

@@ -70,7 +70,8 @@ def add_train_arguments(subparsers: argparse._SubParsersAction) -> None:
                            help="loss weight of the painted objects' pixels relative to the rest")
         if stage != "mono":
             p.add_argument("--backbone", type=Path,
-                           help="a trained transdino run folder or weights directory: its frozen backbone (and, for --inputs predicted, its masks)")
+                           help="a trained transdino run folder or weights directory: its frozen backbone (and, for --inputs predicted, "
+                                "its masks); or a `ghost convert`-ed EfficientNet-Lite file: ImageNet's, frozen, in DINOv3's role")
             p.add_argument("--inputs", choices=("gt", "predicted"), default="gt",
                            help="train on ground-truth inputs (default) or on the predictions of --weights' earlier stages")
             p.add_argument("--transdecomp-run", type=Path, help="a trained transdecomp run folder (alpha and F inputs)")
@@ -86,6 +87,10 @@ def add_train_arguments(subparsers: argparse._SubParsersAction) -> None:
         p.add_argument("--camera", action="store_true",
                        help="pass every training image through a camera model (blur, sensor noise, JPEG) applied "
                             "to every pixel alike (ghost.train.augment.CameraModel)")
+        if stage != "mono":
+            p.add_argument("--denoise", type=float, default=0.0, metavar="H",
+                           help="denoise the training frames once by non-local means of this strength in 8-bit levels "
+                                "(0 = off), taking out the renders' Monte Carlo grain")
         if stage == "transdino":
             p.add_argument("--bce-weight", type=float, default=0.0,
                            help="weight of an extra binary cross-entropy term (0 = the paper's Dice + IoU)")
@@ -95,9 +100,6 @@ def add_train_arguments(subparsers: argparse._SubParsersAction) -> None:
             p.add_argument("--blur-sigma", type=float, default=0.0, metavar="PIXELS",
                            help="blur each training frame by a Gaussian of sigma drawn from [0, PIXELS], so that the "
                                 "renders' Monte Carlo noise is no cue for glass (0 = no blur)")
-            p.add_argument("--denoise", type=float, default=0.0, metavar="H",
-                           help="denoise the training frames once by non-local means of this strength in 8-bit levels "
-                                "(0 = off), taking out the renders' Monte Carlo grain")
         if stage == "geosemtransnet":
             p.add_argument("--opaque-weight", type=float, default=0.0,
                            help="weight of the extra L1 term towards opaque-rgb-imgs (0 = the paper's objective; "
@@ -258,7 +260,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     """Export OUT/checkpoint as if the run had ended there (its provenance says so)."""
     from safetensors.torch import load_file
 
-    from ghost.train.stages import BackboneSpec, save_run_stage
+    from ghost.train.stages import save_run_stage
 
     folder = args.run / "checkpoint"
     scalars = json.loads((folder / "state.json").read_text())
@@ -275,7 +277,7 @@ def cmd_export(args: argparse.Namespace) -> int:
             n_stages = len({k.split(".")[1] for k in state if k.startswith("stages.")})
             widths = tuple(state[f"stages.{i}.0.0.weight"].shape[0] for i in range(n_stages))
             module = LiteBackbone(dim=state["heads.0.weight"].shape[0], widths=widths)
-            config = BackboneSpec(module.dim, widths)
+            config = module.spec()
         elif name == "mono":
             from ghost.downstream.mono import MonoLite, MonoLiteConfig, save_mono
 

@@ -26,10 +26,10 @@ from torch import nn
 from torch.nn import functional as F
 
 from ghost import losses, metrics
-from ghost.backbones import LiteBackbone
-from ghost.checkpoint import (INIT_ONLY_FIELDS, LITE_BACKBONE_DIM, MANIFEST, load_backbone, load_module, load_network,
-                              read_manifest, save_module, save_stages)
-from ghost.models.registry import NETWORKS, build_network, preset_config
+from ghost.backbones import EfficientNetLiteBackbone, LiteBackbone
+from ghost.checkpoint import (INIT_ONLY_FIELDS, LITE_BACKBONE_DIM, MANIFEST, build_backbone, load_backbone, load_module,
+                              load_network, read_manifest, save_module, save_stages)
+from ghost.models.registry import DINO_READERS, NETWORKS, backbone_fields, build_network, preset_config
 from ghost.models.transdecomp import reconstruct
 from ghost.pipeline import MASK_THRESHOLD  # validation cuts at the pipeline's default, whatever a manifest ships
 from ghost.train.augment import CameraModel, augment_batch, denoise_renders, random_blur, resize_batch, simulate_camera
@@ -43,10 +43,11 @@ FIELDS = ("rgb", "mask", "normals", "background", "opaque_rgb", "K")
 
 
 def save_run_stage(out: Path, name: str, module: nn.Module, provenance: dict, config: Any | None = None) -> None:
+    """``config``: a network's config dataclass, or a backbone's manifest entry (``backbone.spec()``)."""
     save_module(module, out / f"{name}.safetensors")
     info = {"provenance": provenance}
     if config is not None:
-        info["config"] = dataclasses.asdict(config)
+        info["config"] = config if isinstance(config, dict) else dataclasses.asdict(config)
     (out / f"{name}.json").write_text(json.dumps(info, indent=2) + "\n")
 
 
@@ -74,21 +75,20 @@ def load_run_stage(run: Path, name: str) -> tuple[nn.Module, dict]:
         module = load_backbone(run, manifest) if name == "backbone" else load_network(run, manifest, name)
         return module.requires_grad_(False), info
     if name == "backbone":
-        module = LiteBackbone(dim=info["config"]["dim"], widths=tuple(info["config"]["widths"]))
+        spec = info["config"] if "kind" in info["config"] else {"kind": "lite", **info["config"]}  # older runs
+        module = build_backbone(spec, run)
     else:
         module = build_network(name, info["config"])
     load_module(module, run / f"{name}.safetensors")
     return module.eval().requires_grad_(False), info
 
 
-@dataclasses.dataclass
-class BackboneSpec:
-    dim: int
-    widths: tuple[int, ...]
-
-    @classmethod
-    def of(cls, backbone: LiteBackbone) -> BackboneSpec:
-        return cls(backbone.dim, tuple(backbone.widths))
+def load_backbone_arg(path: Path) -> nn.Module:
+    """``--backbone``: a TransDINO run folder or weights directory (its frozen backbone), or a
+    ``ghost convert``-ed EfficientNet-Lite file (ImageNet's weights, frozen, in DINOv3's role)."""
+    if path.is_file():
+        return EfficientNetLiteBackbone.imagenet(path)
+    return load_run_stage(path, "backbone")[0]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -103,8 +103,12 @@ class StageTask:
     def __init__(self, train: dict[str, torch.Tensor], val: dict[str, torch.Tensor], size: tuple[int, int],
                  *, upstream: dict[str, nn.Module], inputs: str = "gt", min_crop: float = 0.75,
                  val_limit: int | None = None, net_size: str = "lite",
-                 config_overrides: dict[str, Any] | None = None, max_aspect: float | None = None) -> None:
+                 config_overrides: dict[str, Any] | None = None, max_aspect: float | None = None,
+                 denoise: float = 0.0, camera: CameraModel | None = None) -> None:
         self.train_data = {k: v for k, v in train.items() if k in FIELDS}
+        if denoise > 0:
+            self.train_data["rgb"] = denoise_renders(self.train_data["rgb"], denoise)
+        self.camera = camera
         n = val["rgb"].shape[0] if val_limit is None else min(val_limit, val["rgb"].shape[0])
         self.val = resize_batch({k: decode(k, v[:n]) for k, v in val.items() if k in FIELDS}, size)
         self.num_items = train["rgb"].shape[0]
@@ -117,9 +121,11 @@ class StageTask:
         self.config_overrides = dict(config_overrides or {})
         self.trainable: dict[str, nn.Module] = {}
 
-    def network_config(self, dino_dim: int) -> Any:
-        """The stage's preset with ``--config`` overrides (JSON lists become the configs' tuples)."""
-        preset = preset_config(self.stage, self.net_size, dino_dim)
+    def network_config(self, backbone: nn.Module | None = None) -> Any:
+        """The stage's preset for ``backbone`` with ``--config`` overrides (JSON lists become the
+        configs' tuples)."""
+        dim, layer_dims = (LITE_BACKBONE_DIM, None) if backbone is None else (backbone.dim, backbone.layer_dims)
+        preset = preset_config(self.stage, self.net_size, dim, layer_dims)
         fields = {f.name for f in dataclasses.fields(preset)}
         unknown = sorted(set(self.config_overrides) - fields)
         if unknown:
@@ -128,8 +134,17 @@ class StageTask:
         return dataclasses.replace(preset, **values)
 
     def batch(self, indices: torch.Tensor, generator: torch.Generator) -> dict[str, torch.Tensor]:
+        """Augmented frames; the camera model, when on, sees the image last, as a camera would."""
         raw = {k: decode(k, v[indices]) for k, v in self.train_data.items()}
-        return augment_batch(raw, self.size, generator, min_crop=self.min_crop, max_aspect=self.max_aspect)
+        b = self.stage_batch(augment_batch(raw, self.size, generator, min_crop=self.min_crop, max_aspect=self.max_aspect),
+                             generator)
+        if self.camera is not None:
+            b["rgb"] = simulate_camera(b["rgb"], generator, self.camera)
+        return b
+
+    def stage_batch(self, b: dict[str, torch.Tensor], generator: torch.Generator) -> dict[str, torch.Tensor]:
+        """What a stage changes in a batch before the camera model (none by default)."""
+        return b
 
     def val_batches(self, batch_size: int = 16):
         n = self.val["rgb"].shape[0]
@@ -156,8 +171,7 @@ class StageTask:
     def export(self, out: Path, provenance: dict) -> None:
         for name, module in self.trainable.items():
             save_run_stage(out, name, module, {**provenance, "parameters": sum(p.numel() for p in module.parameters())},
-                           getattr(module, "config", None) if name != "backbone" else
-                           BackboneSpec.of(module))
+                           module.spec() if name == "backbone" else getattr(module, "config", None))
 
 
 class TransDINOTask(StageTask):
@@ -177,20 +191,17 @@ class TransDINOTask(StageTask):
     uniformly from [0, ``blur_sigma``] pixels, so that the renders' Monte Carlo noise, stronger on
     glass than elsewhere, stops being a cue (:func:`ghost.train.augment.random_blur`).
 
-    ``denoise`` > 0 and ``camera`` (not in the paper) take that cue away the other way round: the
-    training frames are denoised once (:func:`ghost.train.augment.denoise_renders`, strength
-    ``denoise``), then every batch passes through a camera model that blurs, adds sensor noise to
-    and JPEG-compresses every pixel alike (:func:`ghost.train.augment.simulate_camera`).
+    ``denoise`` > 0 and ``camera`` (not in the paper, taken by every stage) take that cue away the
+    other way round: the training frames are denoised once (:func:`ghost.train.augment.denoise_renders`,
+    strength ``denoise``), then every batch passes through a camera model that blurs, adds sensor
+    noise to and JPEG-compresses every pixel alike (:func:`ghost.train.augment.simulate_camera`).
     """
 
     stage = "transdino"
 
     def __init__(self, *args, bce_weight: float = 0.0, background_negatives: float = 0.0, blur_sigma: float = 0.0,
-                 denoise: float = 0.0, camera: CameraModel | None = None, **kwargs) -> None:
+                 **kwargs) -> None:
         super().__init__(*args, **kwargs)
-        if denoise > 0:
-            self.train_data["rgb"] = denoise_renders(self.train_data["rgb"], denoise)
-        self.camera = camera
         if not 0.0 <= background_negatives < 1.0:
             raise SystemExit(f"--background-negatives must lie in [0, 1), not {background_negatives}")
         if background_negatives > 0 and "background" not in self.train_data:
@@ -202,7 +213,7 @@ class TransDINOTask(StageTask):
             self.backbone = self.upstream["backbone"]
         else:
             self.backbone = LiteBackbone(dim=LITE_BACKBONE_DIM).train()
-        self.net = build_network("transdino", self.network_config(self.backbone.dim))
+        self.net = build_network("transdino", self.network_config(self.backbone))
         self.trainable = {"transdino": self.net} if self.frozen_backbone else {"backbone": self.backbone, "transdino": self.net}
         self.bce_weight = bce_weight
 
@@ -212,15 +223,12 @@ class TransDINOTask(StageTask):
                 return self.backbone(rgb)
         return self.backbone(rgb)
 
-    def batch(self, indices: torch.Tensor, generator: torch.Generator) -> dict[str, torch.Tensor]:
-        b = super().batch(indices, generator)
+    def stage_batch(self, b: dict[str, torch.Tensor], generator: torch.Generator) -> dict[str, torch.Tensor]:
         if self.background_negatives > 0:
-            shown_empty = (torch.rand(len(indices), generator=generator) < self.background_negatives)[:, None, None, None]
+            shown_empty = (torch.rand(len(b["rgb"]), generator=generator) < self.background_negatives)[:, None, None, None]
             b["rgb"] = torch.where(shown_empty, b["background"], b["rgb"])
             b["mask"] = b["mask"] * ~shown_empty
         b["rgb"] = random_blur(b["rgb"], generator, self.blur_sigma)
-        if self.camera is not None:
-            b["rgb"] = simulate_camera(b["rgb"], generator, self.camera)
         return b
 
     def loss(self, indices, generator):
@@ -235,8 +243,8 @@ class TransDINOTask(StageTask):
     def export(self, out: Path, provenance: dict) -> None:
         super().export(out, provenance)
         if self.frozen_backbone:
-            save_run_stage(out, "backbone", self.backbone, {**provenance, "note": "frozen, from the first TransDINO phase"},
-                           BackboneSpec.of(self.backbone))
+            note = "frozen, from the first TransDINO phase" if isinstance(self.backbone, LiteBackbone) else "frozen, ImageNet's"
+            save_run_stage(out, "backbone", self.backbone, {**provenance, "note": note}, self.backbone.spec())
 
     def validate(self) -> dict[str, float]:
         """``ghost eval``'s two mask scores, per frame at the training size: the two-class mIoU and the
@@ -257,7 +265,7 @@ class TransDecompTask(StageTask):
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
-        self.net = build_network("transdecomp", self.network_config(LITE_BACKBONE_DIM))
+        self.net = build_network("transdecomp", self.network_config())
         self.trainable = {"transdecomp": self.net}
 
     def loss(self, indices, generator):
@@ -293,7 +301,7 @@ class DAFNetTask(StageTask):
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
-        self.net = build_network("dafnet", self.network_config(self.upstream["backbone"].dim))
+        self.net = build_network("dafnet", self.network_config(self.upstream["backbone"]))
         self.trainable = {"dafnet": self.net}
 
     def _forward(self, b):
@@ -336,7 +344,7 @@ class GeoSemTransNetTask(StageTask):
 
     def __init__(self, *args, opaque_weight: float = 0.0, **kwargs) -> None:
         super().__init__(*args, **kwargs)
-        self.net = build_network("geosemtransnet", self.network_config(self.upstream["backbone"].dim))
+        self.net = build_network("geosemtransnet", self.network_config(self.upstream["backbone"]))
         self.trainable = {"geosemtransnet": self.net}
         self.weights = losses.GeoSemTransNetLossWeights(opaque=opaque_weight)
 
@@ -401,31 +409,40 @@ def make_task(args, train_cache, val_cache) -> StageTask:
         if run is None:
             flag = "--backbone" if name in ("backbone", "transdino") else f"--{name}-run"
             raise SystemExit(f"ghost train {args.stage} needs a trained {name}: pass {flag} RUN_FOLDER")
-        upstream[name], _ = load_run_stage(run, name)
+        upstream[name] = load_backbone_arg(run) if name == "backbone" else load_run_stage(run, name)[0]
     overrides = dict(args.config or [])
     if args.init is not None:
         # Fine-tuning keeps the architecture it starts from; --config still changes a field on top.
+        # The backbone's fields come from the backbone trained on (see below).
         init_config = read_run_stage_info(args.init, args.stage)["config"]  # its weights are loaded below
-        overrides = {**{k: v for k, v in init_config.items() if k not in INIT_ONLY_FIELDS}, **overrides}
+        fixed = backbone_fields(args.stage, 0)
+        overrides = {**{k: v for k, v in init_config.items() if k not in INIT_ONLY_FIELDS and k not in fixed}, **overrides}
     kwargs = dict(upstream=upstream, inputs=args.inputs, val_limit=args.val_limit, net_size=args.size,
-                  config_overrides=overrides, min_crop=args.min_crop, max_aspect=args.max_aspect)
+                  config_overrides=overrides, min_crop=args.min_crop, max_aspect=args.max_aspect,
+                  denoise=args.denoise, camera=CameraModel() if args.camera else None)
     if args.stage == "geosemtransnet":
         kwargs["opaque_weight"] = args.opaque_weight
     if args.stage == "transdino":
         kwargs["bce_weight"] = args.bce_weight
         kwargs["background_negatives"] = args.background_negatives
         kwargs["blur_sigma"] = args.blur_sigma
-        kwargs["denoise"] = args.denoise
-        kwargs["camera"] = CameraModel() if args.camera else None
     task = TASKS[args.stage](train_cache, val_cache, args.resolution, **kwargs)
     if args.init is not None:
-        grown = tuple(block for field, block in GROWN_BLOCKS.get(args.stage, {}).items()
-                      if overrides.get(field) and not init_config.get(field))
+        keep_init = [block for field, block in GROWN_BLOCKS.get(args.stage, {}).items()
+                     if overrides.get(field) and not init_config.get(field)]
+        # Onto another backbone: the blocks that read its features start afresh.
+        new_config = dataclasses.asdict(task.net.config)
+        if any(_as_list(init_config.get(k)) != _as_list(new_config[k]) for k in backbone_fields(args.stage, 0)):
+            keep_init += DINO_READERS[args.stage]
         for name, module in task.trainable.items():
-            load_module(module, args.init / f"{name}.safetensors", grown=grown if name == args.stage else ())
+            load_module(module, args.init / f"{name}.safetensors", keep_init=tuple(keep_init) if name == args.stage else ())
         if args.stage == "transdino" and not task.frozen_backbone and (args.init / "backbone.safetensors").is_file():
             load_module(task.backbone, args.init / "backbone.safetensors")
     return task
+
+
+def _as_list(value: Any) -> Any:
+    return list(value) if isinstance(value, (list, tuple)) else value
 
 
 def average_runs(runs: list[Path], stage: str, out: Path) -> Path:
@@ -457,7 +474,7 @@ def average_runs(runs: list[Path], stage: str, out: Path) -> Path:
                   "wall_time_s": round(sum(info["provenance"].get("wall_time_s", 0.0) for _, info in loaded), 1)}
     save_run_stage(out, stage, network, provenance, network.config)
     if stage == "transdino":
-        save_run_stage(out, "backbone", backbone, backbone_info["provenance"], BackboneSpec.of(backbone))
+        save_run_stage(out, "backbone", backbone, backbone_info["provenance"], backbone.spec())
     return out
 
 
@@ -474,6 +491,12 @@ def assemble(runs: dict[str, Path], out: Path, *, fp16: bool = False, model_size
     for name in NETWORKS:
         networks[name], info = load_run_stage(runs[name], name)
         provenance["stages"][name] = info["provenance"]
+        expected = backbone_fields(name, backbone.dim, backbone.layer_dims)
+        got = {key: getattr(networks[name].config, key) for key in expected}
+        if any(_as_list(got[key]) != _as_list(value) for key, value in expected.items()):
+            raise SystemExit(f"ghost train assemble: the {name} of {runs[name]} was trained on another backbone "
+                             f"({got}) than the TransDINO run's {backbone.spec()} ({expected}); train it with "
+                             f"--backbone naming the same backbone")
     first = provenance["stages"]["transdino"]
     provenance.update(
         data=first.get("data"),
@@ -485,7 +508,7 @@ def assemble(runs: dict[str, Path], out: Path, *, fp16: bool = False, model_size
     if model_size is None:
         model_size = tuple(provenance["stages"]["transdecomp"].get("resolution", (256, 256)))
     mask_size = tuple(mask_size or first.get("resolution", model_size))
-    root = save_stages(out, size="lite", backbone_spec={"kind": "lite", "dim": backbone.dim, "widths": list(backbone.widths)},
+    root = save_stages(out, size="lite", backbone_spec=backbone.spec(),
                        backbone=backbone, networks=networks, provenance=provenance,
                        dtype=torch.float16 if fp16 else None, model_size=model_size,
                        mask_size=mask_size if mask_size != tuple(model_size) else None, mirror_mask=mirror_mask,
