@@ -35,10 +35,14 @@ class DinoFeatures:
         patch: (B, C, H/16, W/16) last-layer patch tokens as a grid.
         layers: four (B, C, H/16, W/16) grids from evenly spaced depths, the last equal to ``patch``
             (the ``FOUR_EVEN_INTERVALS`` layer set of DINOv3's dense heads).
+        trunk: ``EfficientNetLiteBackbone`` only: its frozen stride-4 and stride-8 maps, which a
+            TransDINO whose RGB stream starts from the same frozen ImageNet layers takes instead of
+            computing them again (:meth:`EfficientNetLite.pyramid_from`); empty otherwise.
     """
 
     patch: torch.Tensor
     layers: tuple[torch.Tensor, ...]
+    trunk: tuple[torch.Tensor, ...] = ()
 
     @property
     def dim(self) -> int:
@@ -353,6 +357,17 @@ class EfficientNetLite(nn.Module):
         """The outputs of the last block at each of ``strides`` (2, 4, 8, 16 or 32), finest first."""
         return self.block_outputs(rgb, sorted({self._pyramid_ends[s] for s in strides}))
 
+    def pyramid_from(self, trunk: tuple[torch.Tensor, torch.Tensor]) -> tuple[torch.Tensor, ...]:
+        """:meth:`pyramid` from the stride-4 and stride-8 maps that layers equal to this network's
+        own (frozen) ones computed: only the blocks after stride 8 run."""
+        s4, s8 = trunk
+        x, out = s8, [s4, s8]
+        for i in range(self._pyramid_ends[8] + 1, self._pyramid_ends[32] + 1):
+            x = self._blocks[i](x)
+            if i in (self._pyramid_ends[16], self._pyramid_ends[32]):
+                out.append(x)
+        return tuple(out)
+
     def stage_ends(self) -> tuple[int, ...]:
         """The index of each stage's last block (a stage's blocks share one output width)."""
         widths = [block._project_conv.out_channels for block in self._blocks]
@@ -435,6 +450,7 @@ class EfficientNetLiteBackbone(nn.Module):
         self.encoder = encoder.freeze_to(32).requires_grad_(False)
         self.variant = encoder.variant
         self.layer_blocks = encoder.stage_ends()[-self.NUM_LAYERS :]
+        self.trunk_blocks = (encoder._pyramid_ends[4], encoder._pyramid_ends[8])
         self.layer_dims = tuple(encoder._blocks[i]._project_conv.out_channels for i in self.layer_blocks)
         self.dim = self.layer_dims[-1]
 
@@ -447,12 +463,22 @@ class EfficientNetLiteBackbone(nn.Module):
     def forward(self, rgb: torch.Tensor) -> DinoFeatures:
         rgb = _pad_to_patch_multiple(rgb)
         grid = (rgb.shape[-2] // PATCH_SIZE, rgb.shape[-1] // PATCH_SIZE)
+        *trunk, s16a, s16b, s32a, s32b = self.encoder.block_outputs(rgb, self.trunk_blocks + self.layer_blocks)
         layers = tuple(
             x if tuple(x.shape[-2:]) == grid
             else nn.functional.interpolate(x, size=grid, mode="bilinear", align_corners=False)
-            for x in self.encoder.block_outputs(rgb, self.layer_blocks)
+            for x in (s16a, s16b, s32a, s32b)
         )
-        return DinoFeatures(patch=layers[-1], layers=layers)
+        return DinoFeatures(patch=layers[-1], layers=layers, trunk=tuple(trunk))
+
+    def shares_trunk_with(self, encoder: EfficientNetLite) -> bool:
+        """Whether ``encoder`` (TransDINO's RGB stream) starts with this backbone's frozen layers up
+        to stride 8, weight for weight, so that ``DinoFeatures.trunk`` can stand in for them."""
+        if encoder.variant != self.variant or encoder.frozen_stride < 8:
+            return False
+        mine = [t for layer in self.encoder.early_layers(8) for t in layer.state_dict().values()]
+        theirs = [t for layer in encoder.early_layers(8) for t in layer.state_dict().values()]
+        return len(mine) == len(theirs) and all(torch.equal(a, b) for a, b in zip(mine, theirs))
 
     def spec(self) -> dict:
         """The manifest's ``backbone`` entry (the frozen weights go to ``backbone.safetensors``)."""

@@ -107,6 +107,8 @@ class GhostPipeline:
         self._bf16 = bool(bf16)
         self._compiled = bool(compile)
         finish = compile_for_inference if compile else (lambda module: module)
+        if "transdino" in networks and hasattr(networks["transdino"], "share_trunk_with"):
+            networks["transdino"].share_trunk_with(backbone)  # before BatchNorms are folded: weights compared
         self.backbone = finish(prepare_for_inference(backbone, bf16=self._bf16))
         self.networks = {
             name: finish(prepare_for_inference(network, bf16=self._bf16)) for name, network in networks.items()

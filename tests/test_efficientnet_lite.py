@@ -240,3 +240,28 @@ def test_the_imagenet_backbone_is_frozen_and_gives_four_stage_outputs_on_the_pat
     with torch.no_grad():
         stride16 = encoder.pyramid(padded, (16,))[0]
     torch.testing.assert_close(features.layers[1], stride16)
+
+
+def test_transdino_takes_the_frozen_trunk_from_the_imagenet_backbone_when_its_weights_are_the_same(converted):
+    """A TransDINO whose RGB stream starts from ImageNet's frozen layers reads the backbone's stride-4
+    and stride-8 maps instead of computing them again, and predicts what it predicts without them;
+    one whose frozen layers differ from the backbone's computes its own."""
+    from ghost.backbones import EfficientNetLiteBackbone
+    from ghost.models.registry import build_network, preset_config
+
+    backbone = EfficientNetLiteBackbone.imagenet(converted)
+    config = {**preset_config("transdino", "lite", backbone.dim).__dict__, "rgb_encoder": "efficientnet-lite0",
+              "rgb_encoder_weights": str(converted)}
+    torch.manual_seed(0)
+    transdino = build_network("transdino", config).eval()
+    rgb = torch.rand(1, 3, 96, 128)
+    features = backbone(rgb)
+    with torch.no_grad():
+        alone = transdino(rgb, features)
+        assert transdino.share_trunk_with(backbone)
+        transdino.efficientnet._conv_stem.weight.zero_()  # its own first layer is not run any more
+        shared = transdino(rgb, features)
+    torch.testing.assert_close(shared, alone, atol=1e-5, rtol=0)
+
+    other = build_network("transdino", {**config, "rgb_encoder_weights": None})  # random frozen layers
+    assert not other.share_trunk_with(backbone)

@@ -391,10 +391,22 @@ class TransDINO(nn.Module):
         self.refine = (ImageGuidedRefinement(config.decoder_channels[-1], config.image_skip_channels)
                        if config.image_skip_channels else None)
         self.head = nn.Conv2d(config.decoder_channels[-1], 1, 1)
+        self.trunk_shared = False  # see share_trunk_with
 
-    def encode_rgb(self, rgb: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    def share_trunk_with(self, backbone: nn.Module) -> bool:
+        """Take the frozen stride-4 and stride-8 maps from ``backbone``'s features from now on, when
+        the RGB stream's frozen layers are the backbone's own (an EfficientNet-Lite backbone of the
+        same ImageNet weights): the same maps, computed once per image. Returns whether it does."""
+        self.trunk_shared = self.config.rgb_encoder != "resnet" and bool(
+            getattr(backbone, "shares_trunk_with", lambda _: False)(self.efficientnet))
+        return self.trunk_shared
+
+    def encode_rgb(self, rgb: torch.Tensor, dino: DinoFeatures | None = None) -> tuple[torch.Tensor, ...]:
         """F_rgb^1..4, strides 4, 8, 16, 32, from ``rgb`` in [0, 1]; each encoder normalises as it was trained."""
         if self.config.rgb_encoder != "resnet":
+            h, w = rgb.shape[-2:]
+            if self.trunk_shared and dino is not None and dino.trunk and dino.trunk[0].shape[-2:] == (h // 4, w // 4):
+                return self.efficientnet.pyramid_from(dino.trunk)
             return self.efficientnet.pyramid(rgb)
         out = self.resnet(pixel_values=(rgb - self.mean) / self.std, output_hidden_states=True)
         return tuple(out.hidden_states[1:5])  # hidden state 0 is the stem, not a stage
@@ -405,7 +417,7 @@ class TransDINO(nn.Module):
             raise ValueError(f"TransDINO needs H and W divisible by 32, got {h}x{w}")
         if dino.dim != self.config.dino_dim:
             raise ValueError(f"TransDINO was built for {self.config.dino_dim}-channel DINO features, got {dino.dim}")
-        f_rgb = self.encode_rgb(rgb)
+        f_rgb = self.encode_rgb(rgb, dino)
         f_sem = self.semantic_encoder(dino.patch)
         if f_sem.shape[-2:] != f_rgb[3].shape[-2:]:
             raise ValueError(
