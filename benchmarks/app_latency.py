@@ -58,8 +58,10 @@ STAGE_ORDER = ("decode", "queue", "backbone", "transdino", "transdecomp", "dafne
 
 def _runs(server: ServedApp) -> list[dict]:
     """Every run the server has logged as shown: tab, run, (H, W) and its timings."""
-    return [{"tab": int(m[1]), "run": int(m[2]), "size": (int(m[4]), int(m[3])), "timings": json.loads(m[5])}
-            for m in SHOWN.finditer(server.log())]
+    return [
+        {"tab": int(m[1]), "run": int(m[2]), "size": (int(m[4]), int(m[3])), "timings": json.loads(m[5])}
+        for m in SHOWN.finditer(server.log())
+    ]
 
 
 def _wait_runs(server: ServedApp, count: int, timeout: float = 600) -> list[dict]:
@@ -101,7 +103,9 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix="ghost-viz-bench-") as tmp:
         tmp = Path(tmp)
         flags = ["--data", str(CLEARGRASP)] if CLEARGRASP.is_dir() else []
-        small = [_photo(PHOTOS[i % len(PHOTOS)], (640, 480), tmp / f"small{i}.jpg", variant=i) for i in range(args.repeats)]
+        small = [
+            _photo(PHOTOS[i % len(PHOTOS)], (640, 480), tmp / f"small{i}.jpg", variant=i) for i in range(args.repeats)
+        ]
         large = [_photo(p, (1280, 720), tmp / f"large{i}.jpg") for i, p in enumerate(PHOTOS)]
         server = serve(tmp / "latency", *flags)
         try:
@@ -138,8 +142,9 @@ def main() -> int:
         finally:
             server.stop()
 
-        browser_cost = {budget: _browser_cost(_with_budget(flags, budget), tmp, large[0], args.tabs)
-                        for budget in BUDGETS}
+        browser_cost = {
+            budget: _browser_cost(_with_budget(flags, budget), tmp, large[0], args.tabs) for budget in BUDGETS
+        }
 
     stages = {k: statistics.median(r["timings"].get(k, 0.0) for r in latency) for k in STAGE_ORDER}
     total = statistics.median(r["timings"]["to_clouds"] for r in latency)
@@ -151,7 +156,10 @@ def main() -> int:
     print("| stage | median s |\n|---|---|")
     for k, v in stages.items():
         print(f"| {k} | {v:.3f} |")
-    print(f"server peak RSS with four tabs each holding a 1280x720 run: {peak:.0f} MB (target <= 3072 MB); now {current:.0f} MB")
+    print(
+        f"server peak RSS with four tabs each holding a 1280x720 run: {peak:.0f} MB (target <= 3072 MB); "
+        f"now {current:.0f} MB"
+    )
     print(f"browser (headless Chromium, software WebGL): seconds to clouds on the canvas, {args.tabs} tabs at once")
     print("| points per cloud shown | one tab opened | last of the tabs opened at once | 1280x720 upload |")
     print("|---|---|---|---|")

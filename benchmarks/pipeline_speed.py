@@ -119,9 +119,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's, one per core)")
-    parser.add_argument("--sizes", nargs="+", default=["lite", "full", "embedded"], choices=["lite", "full", "embedded"],
-                        help="random lite and full weights, and the shipped GHOST-lite (when assets/ has it)")  # fmt: skip
-    parser.add_argument("--no-compile", action="store_true", help="skip the torch.compile rows (each compiles for a minute)")
+    sizes = ["lite", "full", "embedded"]
+    parser.add_argument(
+        "--sizes", nargs="+", default=sizes, choices=sizes,
+        help="random lite and full weights, and the shipped GHOST-lite (when assets/ has it)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--no-compile", action="store_true", help="skip the torch.compile rows (each compiles for a minute)"
+    )
     parser.add_argument("--json", type=Path, help="write the numbers as JSON")
     parser.add_argument("--peak-memory-child", help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -134,7 +139,10 @@ def main() -> None:
     torch.manual_seed(0)
     throughput = {"fp32": matmul_gflops(torch.float32), "bf16": matmul_gflops(torch.bfloat16)}
     load = os.getloadavg()[0]
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} CPUs, load average {load:.1f} at start")
+    print(
+        f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} CPUs, "
+        f"load average {load:.1f} at start"
+    )
     print(f"matmul throughput (2048^3): fp32 {throughput['fp32']:.0f} GFLOP/s, bf16 {throughput['bf16']:.0f} GFLOP/s\n")
     results: dict = {"matmul_gflops": throughput, "threads": torch.get_num_threads(), "load_average": load}
     header = f"| weights | mode | {' | '.join(STAGES)} | total (sum) | pipeline call | first call |"
@@ -164,7 +172,8 @@ def main() -> None:
                 times = {name: time_call(call, bf16, args.repeats) for name, call in calls.items()}
                 total_call = end_to_end(pipeline, args.repeats)
                 cells = [
-                    f"{times[s] * 1000:.1f} ms ({flops[s] / 1e9:.2f} GF, floor {flops[s] / throughput[dtype] / 1e6:.1f} ms)"
+                    f"{times[s] * 1000:.1f} ms ({flops[s] / 1e9:.2f} GF, "
+                    f"floor {flops[s] / throughput[dtype] / 1e6:.1f} ms)"
                     for s in STAGES
                 ]
                 total = sum(times.values())
@@ -184,7 +193,9 @@ def main() -> None:
             threads = ["--threads", str(args.threads)] if args.threads else []
             out = subprocess.run(
                 [sys.executable, __file__, "--peak-memory-child", str(Path(tmp) / size), *threads],
-                capture_output=True, text=True, check=True,
+                capture_output=True,
+                text=True,
+                check=True,
             )
             peaks[size] = float(out.stdout.strip().splitlines()[-1])
             results[size]["peak_rss_mib_1280x720"] = peaks[size]

@@ -96,6 +96,7 @@ class DINOv3Backbone(nn.Module):
         rgb = _pad_to_patch_multiple(rgb)
         gh, gw = rgb.shape[-2] // PATCH_SIZE, rgb.shape[-1] // PATCH_SIZE
         out = self.model(pixel_values=self.normalise(rgb), output_hidden_states=True)
+
         # transformers applies the final layer norm only to last_hidden_state; DINOv3's own dense heads
         # normalise every intermediate layer they read (get_intermediate_layers(norm=True)), so do we.
         def to_grid(tokens: torch.Tensor) -> torch.Tensor:
@@ -214,7 +215,9 @@ def efficientnet_lite_blocks(variant: str) -> list[tuple[int, int, int, int, int
     neither the first nor the last stage (TF's fix_head_stem).
     """
     if variant not in EFFICIENTNET_LITE_SCALES:
-        raise ValueError(f"Unknown EfficientNet-Lite variant {variant!r}; expected one of {list(EFFICIENTNET_LITE_SCALES)}")
+        raise ValueError(
+            f"Unknown EfficientNet-Lite variant {variant!r}; expected one of {list(EFFICIENTNET_LITE_SCALES)}"
+        )
     width, depth = EFFICIENTNET_LITE_SCALES[variant]
     blocks, out_stride, last = [], 2, len(_EFFICIENTNET_STAGES) - 1
     for i, (expand, kernel, stride, c_out, repeats) in enumerate(_EFFICIENTNET_STAGES):
@@ -239,10 +242,12 @@ class SamePadConv2d(nn.Conv2d):
     with TF's. ``tf_same=False`` gives the symmetric padding instead (kept for the comparison test).
     """
 
-    def __init__(self, c_in: int, c_out: int, kernel: int, stride: int = 1, groups: int = 1, *,
-                 tf_same: bool = True) -> None:
-        super().__init__(c_in, c_out, kernel, stride=stride, groups=groups, bias=False,
-                         padding=0 if tf_same else kernel // 2)
+    def __init__(
+        self, c_in: int, c_out: int, kernel: int, stride: int = 1, groups: int = 1, *, tf_same: bool = True
+    ) -> None:
+        super().__init__(
+            c_in, c_out, kernel, stride=stride, groups=groups, bias=False, padding=0 if tf_same else kernel // 2
+        )
         self.tf_same = tf_same
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -465,7 +470,8 @@ class EfficientNetLiteBackbone(nn.Module):
         grid = (rgb.shape[-2] // PATCH_SIZE, rgb.shape[-1] // PATCH_SIZE)
         *trunk, s16a, s16b, s32a, s32b = self.encoder.block_outputs(rgb, self.trunk_blocks + self.layer_blocks)
         layers = tuple(
-            x if tuple(x.shape[-2:]) == grid
+            x
+            if tuple(x.shape[-2:]) == grid
             else nn.functional.interpolate(x, size=grid, mode="bilinear", align_corners=False)
             for x in (s16a, s16b, s32a, s32b)
         )

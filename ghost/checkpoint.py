@@ -152,7 +152,9 @@ def read_manifest(root: Path) -> dict[str, Any]:
     return manifest
 
 
-def load_stages(root: str | Path, *, dinov3: str | Path | None = None) -> tuple[nn.Module, dict[str, nn.Module], dict[str, Any]]:
+def load_stages(
+    root: str | Path, *, dinov3: str | Path | None = None
+) -> tuple[nn.Module, dict[str, nn.Module], dict[str, Any]]:
     """Load the backbone and the four networks of a weights directory, in eval mode.
 
     Args:

@@ -13,7 +13,8 @@ def add_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dinov3", type=Path, help="local DINOv3 folder (full-size weights only)")
     parser.add_argument("--bf16", action="store_true", help="bf16 autocast (fast on CPUs with AMX)")
     parser.add_argument(
-        "--compile", action="store_true",
+        "--compile",
+        action="store_true",
         help="torch.compile the networks: faster per image, after a first image that compiles (about a minute)",
     )
 
@@ -55,9 +56,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from ghost.visualize import caption, stack_rows
 
     try:
-        pipeline = GhostPipeline.from_pretrained(
-            args.weights, dinov3=args.dinov3, bf16=args.bf16, compile=args.compile
-        )
+        pipeline = GhostPipeline.from_pretrained(args.weights, dinov3=args.dinov3, bf16=args.bf16, compile=args.compile)
     except (CheckpointError, FileNotFoundError) as error:
         _error(str(error))
         return 2

@@ -76,19 +76,29 @@ def compare(a: Path, b: Path, metrics: tuple[str, ...] = DEFAULT_METRICS) -> lis
 
 
 def markdown(lines: list[dict[str, object]], a: Path, b: Path) -> str:
-    out = [f"A = {a}, B = {b}; paired over the frames both scored (difference B - A, ± one standard error)", "",
-           "| row | metric | frames | A | B | B - A |", "|---|---|---:|---:|---:|---:|"]
+    out = [
+        f"A = {a}, B = {b}; paired over the frames both scored (difference B - A, ± one standard error)",
+        "",
+        "| row | metric | frames | A | B | B - A |",
+        "|---|---|---:|---:|---:|---:|",
+    ]
     for line in lines:
-        out.append(f"| {line['row']} | {line['metric']} | {line['n']} | {line['mean_a']:.4f} | {line['mean_b']:.4f} "
-                   f"| {line['diff']:+.4f} ± {line['se']:.4f} |")
+        out.append(
+            f"| {line['row']} | {line['metric']} | {line['n']} | {line['mean_a']:.4f} | {line['mean_b']:.4f} "
+            f"| {line['diff']:+.4f} ± {line['se']:.4f} |"
+        )
     return "\n".join(out) + "\n"
 
 
 def add_compare_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("a", type=Path, help="the baseline `ghost eval` output folder")
     parser.add_argument("b", type=Path, help="the `ghost eval` output folder compared with it")
-    parser.add_argument("--metric", action="append", dest="metrics",
-                        help=f"a frames.csv or stages.csv column (repeatable; default: {', '.join(DEFAULT_METRICS)})")
+    parser.add_argument(
+        "--metric",
+        action="append",
+        dest="metrics",
+        help=f"a frames.csv or stages.csv column (repeatable; default: {', '.join(DEFAULT_METRICS)})",
+    )
 
 
 def run_compare_command(args: argparse.Namespace) -> int:

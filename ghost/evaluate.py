@@ -203,7 +203,9 @@ def evaluate_frame(
         layers = pipeline(sample.rgb, mask=mask)
         images["ghost"] = layers.composite
         if ablate:
-            images.update({row: pipeline(sample.rgb, mask=mask, skip=skip).composite for row, skip in ABLATIONS.items()})
+            images.update(
+                {row: pipeline(sample.rgb, mask=mask, skip=skip).composite for row, skip in ABLATIONS.items()}
+            )
     if sample.opaque_rgb is not None:
         images["opaque"] = sample.opaque_rgb
     scored = {}
@@ -247,8 +249,11 @@ def stage_metrics(layers: Any, sample: Sample) -> dict[str, dict[str, float]]:
     """
     precision, recall = metrics.mask_precision_recall(layers.mask, sample.mask)
     segmentation = {
-        "miou": metrics.miou(layers.mask, sample.mask), "iou": metrics.mask_iou(layers.mask, sample.mask),
-        "precision": precision, "recall": recall, **metrics.mask_error_breakdown(layers.mask, sample.mask),
+        "miou": metrics.miou(layers.mask, sample.mask),
+        "iou": metrics.mask_iou(layers.mask, sample.mask),
+        "precision": precision,
+        "recall": recall,
+        **metrics.mask_error_breakdown(layers.mask, sample.mask),
     }
     out = {"transdino": segmentation}
     if sample.normals is not None:
@@ -338,8 +343,13 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
                         help="reference normals: the dataset's (stored) or derived from its depth (depth)")  # fmt: skip
     parser.add_argument("--gt-mask", action="store_true",
                         help="give GHOST each frame's ground-truth mask (TransDINO replaced by the truth)")  # fmt: skip
-    parser.add_argument("--blur", type=float, default=0.0, metavar="PIXELS",
-                        help="blur every input photo by a Gaussian of this sigma first (robustness to a render's noise)")
+    parser.add_argument(
+        "--blur",
+        type=float,
+        default=0.0,
+        metavar="PIXELS",
+        help="blur every input photo by a Gaussian of this sigma first (robustness to a render's noise)",
+    )
     parser.add_argument("--limit", type=int, help="score only the first N frames")
     parser.add_argument("--out", type=Path, required=True, help="output folder for summary.* and frames.csv")
 

@@ -27,8 +27,10 @@ from torch.nn.utils.fusion import fuse_conv_bn_eval
 _CAST_ONCE = (nn.Conv1d, nn.Conv2d, nn.ConvTranspose2d, nn.Linear, nn.MultiheadAttention)
 # transformers' ResNet blocks apply `convolution` then `normalization` (TransDINO's encoder). Named,
 # not imported: importing transformers costs seconds, and only TransDINO builds these.
-_CONV_THEN_NORM = {("transformers.models.resnet.modeling_resnet", "ResNetConvLayer"),
-                   ("transformers.models.resnet.modeling_resnet", "ResNetShortCut")}
+_CONV_THEN_NORM = {
+    ("transformers.models.resnet.modeling_resnet", "ResNetConvLayer"),
+    ("transformers.models.resnet.modeling_resnet", "ResNetShortCut"),
+}
 
 
 def _foldable(conv: nn.Module, norm: nn.Module) -> bool:

@@ -28,8 +28,8 @@ unweighted term (for logging), so ``total == sum(weight[name] * terms[name])``.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -120,9 +120,7 @@ def dice_loss(
     return (1.0 - (2.0 * inter + eps) / (total + eps)).mean()
 
 
-def iou_loss(
-    logits: torch.Tensor, target: torch.Tensor, *, eps: float = 1.0, from_logits: bool = True
-) -> torch.Tensor:
+def iou_loss(logits: torch.Tensor, target: torch.Tensor, *, eps: float = 1.0, from_logits: bool = True) -> torch.Tensor:
     """L_IoU of Eq. (4): soft Jaccard loss, 1 - (sum(p t) + eps) / (sum p + sum t - sum(p t) + eps).
 
     Same conventions as :func:`dice_loss`: logits in (sigmoid applied here), per-image sums over
@@ -179,9 +177,7 @@ def alpha_blend(alpha: torch.Tensor, foreground: torch.Tensor, background: torch
     return alpha * foreground + (1.0 - alpha) * background
 
 
-def masked_l1_reconstruction(
-    reconstructed: torch.Tensor, image: torch.Tensor, mask: torch.Tensor
-) -> torch.Tensor:
+def masked_l1_reconstruction(reconstructed: torch.Tensor, image: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """L_rec of Eq. (9) [eq:recon_loss]: sum(M |I^ - I|) / sum(M).
 
     * The absolute error is also averaged over the channels (the paper's formula is per pixel), so
@@ -402,18 +398,16 @@ def _camera_facing(normal: torch.Tensor) -> torch.Tensor:
 
 
 def _light_vector(light: Sequence[float] | torch.Tensor, like: torch.Tensor) -> torch.Tensor:
-    l = torch.as_tensor(light, dtype=torch.float32, device=like.device)
-    if l.shape not in ((3,), (like.shape[0], 3)):
-        raise ValueError(f"light must have shape (3,) or (B, 3), got {tuple(l.shape)}")
-    norm = l.norm(dim=-1, keepdim=True)
+    vec = torch.as_tensor(light, dtype=torch.float32, device=like.device)
+    if vec.shape not in ((3,), (like.shape[0], 3)):
+        raise ValueError(f"light must have shape (3,) or (B, 3), got {tuple(vec.shape)}")
+    norm = vec.norm(dim=-1, keepdim=True)
     if bool((norm <= 0).any()):
         raise ValueError("light must be a non-zero vector")
-    return (l / norm).reshape(-1, 3, 1, 1)
+    return (vec / norm).reshape(-1, 3, 1, 1)
 
 
-def lambertian_shading(
-    normal: torch.Tensor, light: Sequence[float] | torch.Tensor = DEFAULT_LIGHT
-) -> torch.Tensor:
+def lambertian_shading(normal: torch.Tensor, light: Sequence[float] | torch.Tensor = DEFAULT_LIGHT) -> torch.Tensor:
     """ReLU(<N, l>) of Eq. (16): the shading of a white Lambertian surface under one distant light.
 
     * ``light`` is the direction from the surface towards the light, in the OpenCV camera frame,
@@ -574,9 +568,7 @@ def boundary_loss(
     return _masked_mean((generated_rgb - image).abs(), boundary_band(mask, band_px))
 
 
-def opaque_supervision_loss(
-    generated_rgb: torch.Tensor, opaque_rgb: torch.Tensor, mask: torch.Tensor
-) -> torch.Tensor:
+def opaque_supervision_loss(generated_rgb: torch.Tensor, opaque_rgb: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Optional, not in the paper: mean over M of |I_gen - I_opaque| towards a ground-truth opaque image.
 
     For data with a painted (opaque) twin of each frame (ClearGrasp, synth-v1's opaque-rgb-imgs).

@@ -21,10 +21,9 @@ from __future__ import annotations
 import hashlib
 import time
 from collections import OrderedDict
-from collections.abc import Callable, Collection
+from collections.abc import Callable, Collection, Iterator
 from contextlib import contextmanager, nullcontext
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 import torch
@@ -143,10 +142,16 @@ class GhostPipeline:
         # Weights trained below the paper's 256x256 (the lite ones, on a CPU) record their resolution.
         model_size = tuple(manifest.get("model_size", MODEL_SIZE))
         return cls(
-            backbone, networks, model_size=model_size, mask_size=manifest.get("mask_size"),
+            backbone,
+            networks,
+            model_size=model_size,
+            mask_size=manifest.get("mask_size"),
             mirror_mask=manifest.get("mirror_mask", False),
             mask_threshold=manifest.get("mask_threshold", MASK_THRESHOLD),
-            trained=trained, manifest=manifest, bf16=bf16, compile=compile,
+            trained=trained,
+            manifest=manifest,
+            bf16=bf16,
+            compile=compile,
         )
 
     @property
@@ -184,7 +189,9 @@ class GhostPipeline:
             # prediction; averaging them removes part of its variance (+1.3 points of val mIoU for
             # GHOST-lite v3, at twice TransDINO's cost).
             mirrored = image.flip(-1)
-            prob = (prob + torch.sigmoid(self.networks["transdino"](mirrored, self.backbone(mirrored)).float()).flip(-1)) / 2
+            prob = (
+                prob + torch.sigmoid(self.networks["transdino"](mirrored, self.backbone(mirrored)).float()).flip(-1)
+            ) / 2
         return prob
 
     def __call__(
@@ -214,7 +221,7 @@ class GhostPipeline:
         if rgb.ndim != 3 or rgb.shape[2] != 3:
             raise ValueError(f"rgb must be (H, W, 3), got shape {rgb.shape}")
         size = rgb.shape[:2]
-        for name, given, ndim in (("mask", mask, 2), ("normals", normals, 3)):
+        for name, given in (("mask", mask), ("normals", normals)):
             if given is not None and tuple(np.shape(given)[:2]) != size:
                 raise ValueError(f"{name} has size {np.shape(given)[:2]}, the image is {size}: they must match")
         unknown = set(skip) - SKIPPABLE

@@ -219,10 +219,16 @@ def predict_prepared(
 
 def add_prepare_arguments(parser: argparse.ArgumentParser) -> None:
     """The flags of ``ghost prepare``."""
-    parser.add_argument("--data", type=Path, required=True, help="dataset folder (ClearGrasp, synth-v1, a folder of images)")
-    parser.add_argument("--out", type=Path, required=True, help="output folder: <frame>/<variant>.rgb.png + manifest.json")
+    parser.add_argument(
+        "--data", type=Path, required=True, help="dataset folder (ClearGrasp, synth-v1, a folder of images)"
+    )
+    parser.add_argument(
+        "--out", type=Path, required=True, help="output folder: <frame>/<variant>.rgb.png + manifest.json"
+    )
     add_pipeline_arguments(parser)
-    parser.add_argument("--ablate", action="store_true", help="also write the Table 5 composites (for ghost eval --ablate)")
+    parser.add_argument(
+        "--ablate", action="store_true", help="also write the Table 5 composites (for ghost eval --ablate)"
+    )
     parser.add_argument("--limit", type=int, help="only the first N frames")
 
 
@@ -230,8 +236,14 @@ def run_prepare_command(args: argparse.Namespace) -> int:
     """Run ``ghost prepare`` from parsed arguments; 0 on success, 2 on a setup error."""
     try:
         manifest = prepare(
-            args.data, args.out, weights=args.weights, dinov3=args.dinov3, bf16=args.bf16,
-            compile=args.compile, ablate=args.ablate, limit=args.limit
+            args.data,
+            args.out,
+            weights=args.weights,
+            dinov3=args.dinov3,
+            bf16=args.bf16,
+            compile=args.compile,
+            ablate=args.ablate,
+            limit=args.limit,
         )
     except (FileNotFoundError, ValueError) as error:
         print(f"ghost prepare: {error}", file=sys.stderr)
@@ -240,8 +252,14 @@ def run_prepare_command(args: argparse.Namespace) -> int:
     variants = sorted({v for f in frames for v in f["images"]})
     print(f"wrote {len(frames)} frames ({', '.join(variants)}) and {MANIFEST} to {args.out}")
     if not manifest["ghost_trained"]:
-        print("ghost prepare: warning: the GHOST weights are untrained (random): the composites are meaningless", file=sys.stderr)
-    print(f"next: write <frame>/<variant>.npy beside each image, then: ghost eval --data {args.data} --depth file:{args.out}")
+        print(
+            "ghost prepare: warning: the GHOST weights are untrained (random): the composites are meaningless",
+            file=sys.stderr,
+        )
+    print(
+        "next: write <frame>/<variant>.npy beside each image, then: "
+        f"ghost eval --data {args.data} --depth file:{args.out}"
+    )
     return 0
 
 

@@ -26,7 +26,6 @@ from ghost.checkpoint import CheckpointError
 from ghost.data import Sample, open_dataset
 from ghost.downstream import available_depth_models
 from ghost.downstream.common import add_depth_model_arguments, depth_model_options
-
 from ghost_viz.engine import Engine
 from ghost_viz.inputs import fit_for_models
 from ghost_viz.origin import OriginPolicy, guard_handshakes
@@ -48,13 +47,17 @@ def demo_sample(height: int = 480, width: int = 640) -> Sample:
     """A drawn stand-in frame (a checkered table seen through a glass ellipse), for when no sample is on disk."""
     v, u = np.mgrid[0:height, 0:width].astype(np.float32)
     checks = ((u // 40 + (v // 40)) % 2).astype(np.float32)
-    rgb = np.stack([0.55 + 0.3 * checks, 0.5 + 0.25 * checks, 0.4 + 0.2 * checks], -1) * (0.7 + 0.3 * v[..., None] / height)
+    rgb = np.stack([0.55 + 0.3 * checks, 0.5 + 0.25 * checks, 0.4 + 0.2 * checks], -1) * (
+        0.7 + 0.3 * v[..., None] / height
+    )
     inside = ((u - width / 2) / (width / 6)) ** 2 + ((v - height / 2) / (height / 3)) ** 2 < 1
     bent = np.roll(rgb, 18, axis=1) * 0.85 + 0.12  # refraction shifts and brightens what lies behind the glass
     rgb = np.where(inside[..., None], bent, rgb)
     from ghost.geometry import intrinsics_from_fov
 
-    return Sample(name="demo", rgb=np.clip(rgb, 0, 1).astype(np.float32), K=intrinsics_from_fov(width, height, np.radians(60)))
+    return Sample(
+        name="demo", rgb=np.clip(rgb, 0, 1).astype(np.float32), K=intrinsics_from_fov(width, height, np.radians(60))
+    )
 
 
 def default_session_dir() -> Path:
@@ -192,23 +195,43 @@ class GhostVizApp:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="ghost-viz", description="The GHOST viser app: every layer, and both depths in 3D.")
+    parser = argparse.ArgumentParser(
+        prog="ghost-viz", description="The GHOST viser app: every layer, and both depths in 3D."
+    )
     parser.add_argument("--host", default="127.0.0.1", help="address to bind (default: loopback only)")
     parser.add_argument("--port", type=int, default=8080, help="port (viser tries the next ones when it is taken)")
     parser.add_argument("--weights", default=None, help="GHOST weights directory (default: the embedded GHOST-lite)")
     add_depth_model_arguments(parser, default=DEFAULT_DEPTH)
-    parser.add_argument("--data", default=None, help="a dataset folder to pick frames from (any layout open_dataset reads)")
-    parser.add_argument("--session-dir", default=None,
-                        help="where each tab's .rrd recording goes (default: $XDG_STATE_HOME/ghost-viz/sessions, "
-                             "else ~/.local/state/ghost-viz/sessions)")
-    parser.add_argument("--shown-points", type=int, default=ViewSettings.shown_points,
-                        help="points per cloud sent to the browser at first (the 3D tab's slider changes it; "
-                             "exports keep every pixel) (default: %(default)s)")
-    parser.add_argument("--max-recording-mb", type=float, default=MAX_RECORDING_BYTES / 2**20,
-                        help="a tab's recording stops growing at this size (default: %(default).0f)")
-    parser.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
-                        help="a web origin (scheme://host:port) whose pages may open the app's websocket, besides "
-                             "the app's own address; repeat for more (e.g. an ssh tunnel on another local port)")
+    parser.add_argument(
+        "--data", default=None, help="a dataset folder to pick frames from (any layout open_dataset reads)"
+    )
+    parser.add_argument(
+        "--session-dir",
+        default=None,
+        help="where each tab's .rrd recording goes (default: $XDG_STATE_HOME/ghost-viz/sessions, "
+        "else ~/.local/state/ghost-viz/sessions)",
+    )
+    parser.add_argument(
+        "--shown-points",
+        type=int,
+        default=ViewSettings.shown_points,
+        help="points per cloud sent to the browser at first (the 3D tab's slider changes it; "
+        "exports keep every pixel) (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--max-recording-mb",
+        type=float,
+        default=MAX_RECORDING_BYTES / 2**20,
+        help="a tab's recording stops growing at this size (default: %(default).0f)",
+    )
+    parser.add_argument(
+        "--allow-origin",
+        action="append",
+        default=[],
+        metavar="ORIGIN",
+        help="a web origin (scheme://host:port) whose pages may open the app's websocket, besides "
+        "the app's own address; repeat for more (e.g. an ssh tunnel on another local port)",
+    )
     return parser
 
 
@@ -216,21 +239,34 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if args.host not in LOOPBACK:
-        log.warning("binding %s: anyone who can reach it can use this app and its files (viser has no "
-                    "authentication); prefer the default 127.0.0.1 with `ssh -L 8080:127.0.0.1:8080`", args.host)
+        log.warning(
+            "binding %s: anyone who can reach it can use this app and its files (viser has no "
+            "authentication); prefer the default 127.0.0.1 with `ssh -L 8080:127.0.0.1:8080`",
+            args.host,
+        )
     try:
         engine = Engine.load(args.weights, args.depth, **depth_model_options(args))
     except CheckpointError as error:
         print(f"ghost-viz: {error}", file=sys.stderr)
         return 2
     except (ValueError, FileNotFoundError, ImportError) as error:
-        print(f"ghost-viz: cannot load the depth model {args.depth!r}: {error}\n"
-              f"Pass --depth NAME[:ARG]; registered: {', '.join(available_depth_models())}", file=sys.stderr)
+        print(
+            f"ghost-viz: cannot load the depth model {args.depth!r}: {error}\n"
+            f"Pass --depth NAME[:ARG]; registered: {', '.join(available_depth_models())}",
+            file=sys.stderr,
+        )
         return 2
     try:
-        app = GhostVizApp(engine, host=args.host, port=args.port, data=args.data, session_dir=args.session_dir,
-                          allow_origins=tuple(args.allow_origin), max_recording_bytes=int(args.max_recording_mb * 2**20),
-                          shown_points=args.shown_points)
+        app = GhostVizApp(
+            engine,
+            host=args.host,
+            port=args.port,
+            data=args.data,
+            session_dir=args.session_dir,
+            allow_origins=tuple(args.allow_origin),
+            max_recording_bytes=int(args.max_recording_mb * 2**20),
+            shown_points=args.shown_points,
+        )
     except (FileNotFoundError, ValueError) as error:
         print(f"ghost-viz: {error}", file=sys.stderr)
         return 2

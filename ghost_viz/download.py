@@ -41,15 +41,23 @@ def send_file(client: Any, path: Path, filename: str, *, timeout: float = 600.0)
     size = path.stat().st_size
     parts = math.ceil(size / CHUNK_BYTES)
     transfer = uuid.uuid4().hex
-    connection.queue_message(_messages.FileTransferStartDownload(
-        save_immediately=True, transfer_uuid=transfer, filename=filename, mime_type="application/octet-stream",
-        part_count=parts, size_bytes=size))
+    connection.queue_message(
+        _messages.FileTransferStartDownload(
+            save_immediately=True,
+            transfer_uuid=transfer,
+            filename=filename,
+            mime_type="application/octet-stream",
+            part_count=parts,
+            size_bytes=size,
+        )
+    )
     deadline = time.monotonic() + timeout
     with path.open("rb") as file:
         for index in range(parts):
             chunk = file.read(min(CHUNK_BYTES, size - index * CHUNK_BYTES))
-            connection.queue_message(_messages.FileTransferPart(None, transfer_uuid=transfer, part_index=index,
-                                                                content=chunk))
+            connection.queue_message(
+                _messages.FileTransferPart(None, transfer_uuid=transfer, part_index=index, content=chunk)
+            )
             client.flush()
             while True:
                 waiting, closed = _backlog(connection)

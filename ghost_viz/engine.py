@@ -24,7 +24,6 @@ from ghost.downstream import DepthModel, DepthPrediction, get_depth_model
 from ghost.evaluate import score_prediction
 from ghost.layers import GhostLayers
 from ghost.pipeline import GhostPipeline
-
 from ghost_viz.state import DepthResult, RunOptions, RunResult
 
 log = logging.getLogger(__name__)
@@ -112,8 +111,12 @@ class Engine:
                 normals = sample.normals
             elif sample.depth is not None and sample.K is not None:
                 baseline = geometry.normal_baseline(h, w)
-                normals, _ = cached(cache, "gt_normals", (sample.depth, _k_key(sample.K)),
-                                    lambda: geometry.normals_from_depth(sample.depth, sample.K, baseline=baseline))
+                normals, _ = cached(
+                    cache,
+                    "gt_normals",
+                    (sample.depth, _k_key(sample.K)),
+                    lambda: geometry.normals_from_depth(sample.depth, sample.K, baseline=baseline),
+                )
                 notes.append("ground-truth normals taken from the ground-truth depth")
             else:
                 notes.append("no ground-truth normals: DAF-Net ran")
@@ -152,7 +155,9 @@ class Engine:
         tell(STAGE_LABELS["depth_raw"], timings)
         start = time.perf_counter()
         if K is None and (options.intrinsics == "model" or self.model_predicts_K is not False):
-            raw, fresh = cached(cache, "depth_raw", (sample.rgb, None), lambda: self._predict(sample.rgb, None, raw_key))
+            raw, fresh = cached(
+                cache, "depth_raw", (sample.rgb, None), lambda: self._predict(sample.rgb, None, raw_key)
+            )
             recomputed += ["depth_raw"] if fresh else []
             self.model_predicts_K = raw.K is not None
             if raw.K is not None:
@@ -164,15 +169,21 @@ class Engine:
         if K is None:
             K, source = K_fov, "fov"
         if raw is None:
-            raw, fresh = cached(cache, "depth_raw", (sample.rgb, _k_key(K)), lambda: self._predict(sample.rgb, K, raw_key))
+            raw, fresh = cached(
+                cache, "depth_raw", (sample.rgb, _k_key(K)), lambda: self._predict(sample.rgb, K, raw_key)
+            )
             recomputed += ["depth_raw"] if fresh else []
         if "depth_raw" in recomputed:
             timings["depth_raw"] = time.perf_counter() - start
 
         tell(STAGE_LABELS["depth_ghost"], timings)
         start = time.perf_counter()
-        ghost, fresh = cached(cache, "depth_ghost", (layers, _k_key(K)),
-                              lambda: self._predict(layers.composite, K, f"{sample.name}/ghost"))
+        ghost, fresh = cached(
+            cache,
+            "depth_ghost",
+            (layers, _k_key(K)),
+            lambda: self._predict(layers.composite, K, f"{sample.name}/ghost"),
+        )
         if fresh:
             recomputed.append("depth_ghost")
             timings["depth_ghost"] = time.perf_counter() - start
@@ -184,19 +195,31 @@ class Engine:
         if sample.depth is not None:
             tell(STAGE_LABELS["metrics"], timings)
             region = sample.mask if sample.mask is not None else layers.mask
-            truth = Sample(name=sample.name, rgb=sample.rgb, mask=region, depth=sample.depth, normals=sample.normals, K=K)
+            truth = Sample(
+                name=sample.name, rgb=sample.rgb, mask=region, depth=sample.depth, normals=sample.normals, K=K
+            )
             baseline = geometry.normal_baseline(h, w)
             metrics = {}
             for row, shown in depths.items():
-                values, _, _ = score_prediction(DepthPrediction(depth=shown.depth, metric=True), truth, align="none",
-                                                normal_baseline=baseline)
+                values, _, _ = score_prediction(
+                    DepthPrediction(depth=shown.depth, metric=True), truth, align="none", normal_baseline=baseline
+                )
                 metrics[row] = values
             if sample.mask is None:
                 notes.append("no ground-truth mask: metrics inside GHOST's mask")
             timings["metrics"] = time.perf_counter() - start
         return RunResult(
-            index=index, sample=sample, layers=layers, K=K, K_source=source, depths=depths, metrics=metrics,
-            metrics_mask=mask_name, timings=timings, recomputed=tuple(recomputed), notes=tuple(dict.fromkeys(notes)),
+            index=index,
+            sample=sample,
+            layers=layers,
+            K=K,
+            K_source=source,
+            depths=depths,
+            metrics=metrics,
+            metrics_mask=mask_name,
+            timings=timings,
+            recomputed=tuple(recomputed),
+            notes=tuple(dict.fromkeys(notes)),
         )
 
     @staticmethod
@@ -212,5 +235,11 @@ class Engine:
             return DepthResult(aligned, prediction.confidence, False, scale, shift, prediction.K)
         scale = 1.0 / float(np.median(depth[valid])) if valid.any() else 1.0
         notes.append("relative depth without ground truth: shown with its median at 1 m")
-        return DepthResult(np.where(valid, depth * scale, 0.0).astype(np.float32), prediction.confidence, False, scale, 0.0,
-                           prediction.K)
+        return DepthResult(
+            np.where(valid, depth * scale, 0.0).astype(np.float32),
+            prediction.confidence,
+            False,
+            scale,
+            0.0,
+            prediction.K,
+        )

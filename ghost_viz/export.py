@@ -17,7 +17,6 @@ import numpy as np
 
 from ghost import geometry
 from ghost.visualize import caption, figure_strip, strip
-
 from ghost_viz.panels import depth_pictures
 from ghost_viz.state import CLOUD_TITLES, RunResult
 

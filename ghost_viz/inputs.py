@@ -177,8 +177,10 @@ def exr_header(data: bytes, name: str) -> Header:
         (size,) = struct.unpack("<i", data[pos : pos + 4])
         pos += 4
         if size < 0 or pos + size > len(data):
-            raise UploadError(f"{name} is not a readable EXR file: attribute {attribute[:40]!r} declares "
-                              f"{size} bytes, {len(data) - pos} remain")
+            raise UploadError(
+                f"{name} is not a readable EXR file: attribute {attribute[:40]!r} declares "
+                f"{size} bytes, {len(data) - pos} remain"
+            )
         value, pos = data[pos : pos + size], pos + size
         if attribute == b"dataWindow" and size == 16:
             xmin, ymin, xmax, ymax = struct.unpack("<4i", value)
@@ -225,8 +227,9 @@ def read_header(data: bytes, kind: Kind, name: str) -> Header:
     return exr_header(data, name) if kind == "exr" else raster_header(data, kind, name)
 
 
-def _decode_pixels(data: bytes, kind: Kind, name: str, header: Header | None = None,
-                   max_side: int | None = None) -> np.ndarray:
+def _decode_pixels(
+    data: bytes, kind: Kind, name: str, header: Header | None = None, max_side: int | None = None
+) -> np.ndarray:
     """Any image upload -> its decoded array, once its header (read here unless given) passes the caps."""
     header = header or read_header(data, kind, name)
     check_header(header, name)
@@ -300,8 +303,10 @@ def _shrink(array: np.ndarray, max_side: int) -> np.ndarray:
         array = array.astype(np.float32)
     size = (max(1, round(w * scale)), max(1, round(h * scale)))
     if array.ndim == 3 and array.shape[2] > 4:  # OpenCV resizes at most 4 channels at a time
-        groups = [cv2.resize(np.ascontiguousarray(array[..., i : i + 4]), size, interpolation=cv2.INTER_AREA)
-                  for i in range(0, array.shape[2], 4)]
+        groups = [
+            cv2.resize(np.ascontiguousarray(array[..., i : i + 4]), size, interpolation=cv2.INTER_AREA)
+            for i in range(0, array.shape[2], 4)
+        ]
         return np.dstack(groups)
     return cv2.resize(array, size, interpolation=cv2.INTER_AREA)
 
@@ -398,8 +403,10 @@ def _load_npy(data: bytes, name: str) -> np.ndarray:
         raise UploadError(f"{name} holds Python objects; a depth map is an array of numbers")
     count = math.prod(shape)
     if count > MAX_DECODE_PIXELS or count * dtype.itemsize > len(data):
-        raise UploadError(f"{name} declares an array of shape {shape} that its {len(data)} bytes cannot hold "
-                          f"or that exceeds {MAX_DECODE_PIXELS / 1e6:.0f} M values")
+        raise UploadError(
+            f"{name} declares an array of shape {shape} that its {len(data)} bytes cannot hold "
+            f"or that exceeds {MAX_DECODE_PIXELS / 1e6:.0f} M values"
+        )
     try:
         return np.load(io.BytesIO(data), allow_pickle=False)
     except Exception as error:
@@ -545,8 +552,10 @@ def validate_intrinsics(K: np.ndarray, size: tuple[int, int], name: str) -> np.n
         raise UploadError(f"{name}: the focal lengths must be positive (fx {fx:g}, fy {fy:g})")
     fov_x, fov_y = (math.degrees(2 * math.atan2(side / 2, f)) for side, f in ((w, fx), (h, fy)))
     if not (1 < fov_x < 179 and 1 < fov_y < 179):
-        raise UploadError(f"{name}: fx {fx:g}, fy {fy:g} give a field of view of {fov_x:.3g} x {fov_y:.3g} degrees "
-                          f"on this {w}x{h} photo; a camera's lies between 1 and 179")
+        raise UploadError(
+            f"{name}: fx {fx:g}, fy {fy:g} give a field of view of {fov_x:.3g} x {fov_y:.3g} degrees "
+            f"on this {w}x{h} photo; a camera's lies between 1 and 179"
+        )
     if not (-w <= cx <= 2 * w and -h <= cy <= 2 * h):
         raise UploadError(f"{name}: the principal point ({cx:g}, {cy:g}) lies far outside this {w}x{h} photo")
     if abs(np.linalg.det(K)) < 1e-12 * fx * fy:

@@ -87,10 +87,16 @@ def guard_handshakes(policy: OriginPolicy) -> Iterator[None]:
                 origins, hosts = request.headers.get_all("Origin"), request.headers.get_all("Host")
                 origin, host = (origins or [None])[0], (hosts or [None])[0]
                 if len(origins) > 1 or len(hosts) > 1 or not policy.allows(origin, host, connection.local_address[1]):
-                    log.warning("refused a websocket from Origin %r (Host %r): not in the allowlist; "
-                                "add it with --allow-origin", origin, host)
-                    return connection.respond(http.HTTPStatus.FORBIDDEN, "Origin not allowed: start ghost-viz with "
-                                              "--allow-origin for this page's origin\n")
+                    log.warning(
+                        "refused a websocket from Origin %r (Host %r): not in the allowlist; "
+                        "add it with --allow-origin",
+                        origin,
+                        host,
+                    )
+                    return connection.respond(
+                        http.HTTPStatus.FORBIDDEN,
+                        "Origin not allowed: start ghost-viz with --allow-origin for this page's origin\n",
+                    )
             return process_request(connection, request) if process_request is not None else None
 
         return serve(handler, *args, process_request=check, **kwargs)

@@ -14,7 +14,6 @@ import numpy as np
 import viser
 
 from ghost.visualize import FIG1_CAPTIONS, colormap, layer_images
-
 from ghost_viz.scene import MAX_CLOUD_POINTS
 from ghost_viz.state import CLOUD_TITLES, CLOUDS, RunResult, ViewSettings
 
@@ -22,8 +21,8 @@ GUI_IMAGE_WIDTH = 320  # layer thumbnails are sent at this width; the figure exp
 LAYER_KEYS = ("rgb", "mask", "alpha", "foreground", "normal", "confidence", "textured", "composite")
 DEPTH_KEYS = ("depth_raw", "depth_ghost", "depth_gt", "error_raw", "error_ghost")
 TITLES = dict(zip(LAYER_KEYS, FIG1_CAPTIONS, strict=True)) | {
-    "depth_raw": "Depth from the raw photo", "depth_ghost": "Depth from the GHOST image", "depth_gt": "Ground-truth depth",
-    "error_raw": "|error| raw", "error_ghost": "|error| GHOST",
+    "depth_raw": "Depth from the raw photo", "depth_ghost": "Depth from the GHOST image",
+    "depth_gt": "Ground-truth depth", "error_raw": "|error| raw", "error_ghost": "|error| GHOST",
 }  # fmt: skip
 INTRINSICS_CHOICES = ("auto", "frame", "model", "fov")
 PHOTO_MIME = "image/png,image/jpeg,image/webp,.exr,.png,.jpg,.jpeg,.webp"
@@ -100,64 +99,97 @@ def make_panels(gui: viser.GuiApi, *, frames: list[str], view: ViewSettings, fov
     """Build one tab's GUI in ``gui`` (a ``client.gui``)."""
     tabs = gui.add_tab_group()
     with tabs.add_tab("Input", viser.Icon.PHOTO):
-        photo = gui.add_upload_button("Upload photo", icon=viser.Icon.UPLOAD, mime_type=PHOTO_MIME,
-                                      hint="PNG, JPEG, WEBP or EXR; runs GHOST at once")
+        photo = gui.add_upload_button(
+            "Upload photo",
+            icon=viser.Icon.UPLOAD,
+            mime_type=PHOTO_MIME,
+            hint="PNG, JPEG, WEBP or EXR; runs GHOST at once",
+        )
         with gui.add_folder("Ground truth (optional)", expand_by_default=False):
             mask = gui.add_upload_button("Upload mask", mime_type=PHOTO_MIME, hint="non-zero = transparent object")
-            depth = gui.add_upload_button("Upload depth", mime_type=".npy,.exr,.png",
-                                          hint=".npy / EXR in metres, 16-bit PNG in millimetres")
-            intrinsics_file = gui.add_upload_button("Upload intrinsics", mime_type=".json,.yaml,.yml,.txt",
-                                                    hint="fx, fy, cx, cy (+ xres, yres) as JSON/YAML, or 4 / 9 numbers")
+            depth = gui.add_upload_button(
+                "Upload depth", mime_type=".npy,.exr,.png", hint=".npy / EXR in metres, 16-bit PNG in millimetres"
+            )
+            intrinsics_file = gui.add_upload_button(
+                "Upload intrinsics",
+                mime_type=".json,.yaml,.yml,.txt",
+                hint="fx, fy, cx, cy (+ xres, yres) as JSON/YAML, or 4 / 9 numbers",
+            )
         frame = load_frame = None
         if frames:
             frame = gui.add_dropdown("Dataset frame", tuple(frames), initial_value=frames[0])
             load_frame = gui.add_button("Load frame", icon=viser.Icon.DATABASE)
-        intrinsics = gui.add_dropdown("Intrinsics", INTRINSICS_CHOICES, initial_value="auto",
-                                      hint="auto: the frame's K, else the depth model's, else the FOV slider")
+        intrinsics = gui.add_dropdown(
+            "Intrinsics",
+            INTRINSICS_CHOICES,
+            initial_value="auto",
+            hint="auto: the frame's K, else the depth model's, else the FOV slider",
+        )
         fov = gui.add_slider("Horizontal FOV (°)", min=20.0, max=120.0, step=1.0, initial_value=fov_deg)
         run = gui.add_button("Run", icon=viser.Icon.PLAYER_PLAY)
         progress = gui.add_progress_bar(0.0, animated=False)
         status = gui.add_markdown("")
     with tabs.add_tab("Layers", viser.Icon.STACK_2):
         scale = gui.add_markdown("")
-        images = {key: gui.add_image(_blank(), label=TITLES[key], format="jpeg", jpeg_quality=85)
-                  for key in LAYER_KEYS + DEPTH_KEYS}
+        images = {
+            key: gui.add_image(_blank(), label=TITLES[key], format="jpeg", jpeg_quality=85)
+            for key in LAYER_KEYS + DEPTH_KEYS
+        }
     with tabs.add_tab("3D", viser.Icon.CUBE):
-        point_size = gui.add_slider("Point size (mm)", min=0.5, max=20.0, step=0.5, initial_value=view.point_size * 1000)
+        point_size = gui.add_slider(
+            "Point size (mm)", min=0.5, max=20.0, step=0.5, initial_value=view.point_size * 1000
+        )
         color_by = gui.add_dropdown("Colour by", ("RGB", "depth error", "mask"), initial_value=view.color_by)
         mask_only = gui.add_checkbox("Mask only", view.mask_only)
-        min_confidence = gui.add_slider("Drop least confident (%)", min=0.0, max=95.0, step=5.0,
-                                        initial_value=view.min_confidence)
+        min_confidence = gui.add_slider(
+            "Drop least confident (%)", min=0.0, max=95.0, step=5.0, initial_value=view.min_confidence
+        )
         spacing = gui.add_slider("Distance between clouds (m)", min=0.0, max=3.0, step=0.05, initial_value=view.spacing)
-        shown_points = gui.add_slider("Points shown per cloud (k)", min=10, max=MAX_CLOUD_POINTS // 1000, step=10,
-                                      initial_value=view.shown_points // 1000,
-                                      hint="What the browser draws; exports keep every pixel")
+        shown_points = gui.add_slider(
+            "Points shown per cloud (k)",
+            min=10,
+            max=MAX_CLOUD_POINTS // 1000,
+            step=10,
+            initial_value=view.shown_points // 1000,
+            hint="What the browser draws; exports keep every pixel",
+        )
         show = {name: gui.add_checkbox(f"Show {CLOUD_TITLES[name]}", view.show[name]) for name in CLOUDS}
         frustums = gui.add_checkbox("Camera frustums", view.frustums)
         reset_view = gui.add_button("Reset view", icon=viser.Icon.FOCUS_CENTERED)
         note = gui.add_markdown("")
     with tabs.add_tab("Debug", viser.Icon.BUG):
-        gui.add_markdown("Replace a stage by ground truth or drop it (the paper's Tables 5-6); "
-                         "only what changed runs again.")
+        gui.add_markdown(
+            "Replace a stage by ground truth or drop it (the paper's Tables 5-6); only what changed runs again."
+        )
         gt_mask = gui.add_checkbox("GT mask for TransDINO", False, hint="replace TransDINO's mask by the ground truth")
-        gt_normals = gui.add_checkbox("GT normals for DAF-Net", False, hint="replace DAF-Net's normals by the ground truth")
+        gt_normals = gui.add_checkbox(
+            "GT normals for DAF-Net", False, hint="replace DAF-Net's normals by the ground truth"
+        )
         drop_transdecomp = gui.add_checkbox("Drop TransDecomp", False)
         drop_dafnet = gui.add_checkbox("Drop DAF-Net", False)
         summary = gui.add_markdown("")
     with tabs.add_tab("Metrics", viser.Icon.CHART_BAR):
         metrics = gui.add_markdown("No run yet.")
     with tabs.add_tab("Export", viser.Icon.DOWNLOAD):
-        figure = gui.add_button("Figure (PNG)", icon=viser.Icon.PHOTO,
-                                hint="the layer strip plus renders of the clouds from the current view")
+        figure = gui.add_button(
+            "Figure (PNG)",
+            icon=viser.Icon.PHOTO,
+            hint="the layer strip plus renders of the clouds from the current view",
+        )
         cloud_format = gui.add_dropdown("Point-cloud format", ("ply", "glb"), initial_value="ply")
-        clouds = {name: gui.add_button(f"Cloud: {CLOUD_TITLES[name]}", icon=viser.Icon.CLOUD_DOWNLOAD) for name in CLOUDS}
+        clouds = {
+            name: gui.add_button(f"Cloud: {CLOUD_TITLES[name]}", icon=viser.Icon.CLOUD_DOWNLOAD) for name in CLOUDS
+        }
         layers = gui.add_button("Layers (NPZ)", icon=viser.Icon.FILE_ZIP)
         recording = gui.add_button("Session recording (.rrd)", icon=viser.Icon.MOVIE)
     return Panels(
-        input=InputPanel(photo, mask, depth, intrinsics_file, frame, load_frame, intrinsics, fov, run, progress, status),
+        input=InputPanel(
+            photo, mask, depth, intrinsics_file, frame, load_frame, intrinsics, fov, run, progress, status
+        ),
         layers=LayerPanel(images, scale),
-        view=ViewPanel(point_size, color_by, mask_only, min_confidence, spacing, shown_points, show, frustums, reset_view,
-                       note),
+        view=ViewPanel(
+            point_size, color_by, mask_only, min_confidence, spacing, shown_points, show, frustums, reset_view, note
+        ),
         debug=DebugPanel(gt_mask, gt_normals, drop_transdecomp, drop_dafnet, summary),
         metrics=metrics,
         export=ExportPanel(figure, cloud_format, clouds, layers, recording),
@@ -178,7 +210,7 @@ def depth_pictures(result: RunResult) -> tuple[dict[str, np.ndarray], str]:
     if gt is not None:
         maps["depth_gt"] = gt
     values = np.concatenate([m[np.isfinite(m) & (m > 0)] for m in maps.values()])
-    lo, hi = (np.percentile(values, [2, 98]) if values.size else (0.0, 1.0))
+    lo, hi = np.percentile(values, [2, 98]) if values.size else (0.0, 1.0)
     pictures = {key: colormap(m, vmin=lo, vmax=hi, valid=m > 0) for key, m in maps.items()}
     text = f"Depth colour scale (turbo): {lo:.2f} m → {hi:.2f} m, shared by every depth map."
     if gt is not None:
@@ -202,9 +234,11 @@ def gui_pictures(result: RunResult) -> tuple[dict[str, np.ndarray], str]:
 
 
 METRIC_ROWS = (
-    ("rmse", "RMSE (m) ↓"), ("rel", "REL ↓"), ("mae", "MAE (m) ↓"), ("delta_1.01", "δ1.01 ↑"), ("delta_1.03", "δ1.03 ↑"),
-    ("delta_1.05", "δ1.05 ↑"), ("delta_1.10", "δ1.10 ↑"), ("delta_1.25", "δ1.25 ↑"),
-    ("normal_mean", "normals: mean (°) ↓"), ("normal_median", "normals: median (°) ↓"), ("normal_rmse", "normals: RMSE (°) ↓"),
+    ("rmse", "RMSE (m) ↓"), ("rel", "REL ↓"), ("mae", "MAE (m) ↓"),
+    ("delta_1.01", "δ1.01 ↑"), ("delta_1.03", "δ1.03 ↑"), ("delta_1.05", "δ1.05 ↑"), ("delta_1.10", "δ1.10 ↑"),
+    ("delta_1.25", "δ1.25 ↑"),
+    ("normal_mean", "normals: mean (°) ↓"), ("normal_median", "normals: median (°) ↓"),
+    ("normal_rmse", "normals: RMSE (°) ↓"),
     ("normal_within_11.25", "normals: < 11.25° (%) ↑"), ("normal_within_22.5", "normals: < 22.5° (%) ↑"),
     ("normal_within_30", "normals: < 30° (%) ↑"),
 )  # fmt: skip
@@ -214,8 +248,12 @@ def metrics_markdown(result: RunResult) -> str:
     """The paper's depth and normal metrics, raw vs GHOST, as a markdown table (or why there are none)."""
     if not result.metrics:
         return "No ground truth for this frame: upload a depth map (and a mask) to see metrics."
-    lines = [f"Inside the {result.metrics_mask} mask. Depth model: raw photo vs GHOST image.", "",
-             "| metric | raw | GHOST |", "|---|---|---|"]
+    lines = [
+        f"Inside the {result.metrics_mask} mask. Depth model: raw photo vs GHOST image.",
+        "",
+        "| metric | raw | GHOST |",
+        "|---|---|---|",
+    ]
     raw, ghost = result.metrics.get("raw", {}), result.metrics.get("ghost", {})
     for key, title in METRIC_ROWS:
         a, b = raw.get(key, float("nan")), ghost.get(key, float("nan"))

@@ -30,7 +30,6 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from ghost.visualize import layer_images, to_uint8
-
 from ghost_viz.panels import metrics_markdown
 from ghost_viz.scene import Cloud
 from ghost_viz.state import CLOUD_TITLES, CLOUDS, RunResult
@@ -56,8 +55,11 @@ def blueprint() -> rrb.Blueprint:
         rrb.Vertical(
             rrb.Horizontal(*views_3d),
             rrb.Horizontal(*layers),
-            rrb.Horizontal(*depth, rrb.TextDocumentView(origin="metrics/table", name="metrics"),
-                           rrb.TimeSeriesView(origin="metrics", name="metrics per run")),
+            rrb.Horizontal(
+                *depth,
+                rrb.TextDocumentView(origin="metrics/table", name="metrics"),
+                rrb.TimeSeriesView(origin="metrics", name="metrics per run"),
+            ),
             row_shares=[3, 1, 1],
         ),
         collapse_panels=True,
@@ -113,16 +115,20 @@ class TabRecording:
                 for entity in ("camera", "camera/image", "camera/depth", "points"):
                     rec.log(f"world/{name}/{entity}", rr.Clear(recursive=False))
                 continue
-            rec.log(f"world/{name}/camera", rr.Pinhole(image_from_camera=result.K, width=w, height=h,
-                                                       camera_xyz=rr.ViewCoordinates.RDF))
+            rec.log(
+                f"world/{name}/camera",
+                rr.Pinhole(image_from_camera=result.K, width=w, height=h, camera_xyz=rr.ViewCoordinates.RDF),
+            )
             rec.log(f"world/{name}/camera/image", rr.Image(to_uint8(images[name])).compress(jpeg_quality=85))
             millimetres = np.clip(np.nan_to_num(depths[name], nan=0.0, posinf=0.0) * 1000.0, 0, 65535)
             rec.log(f"world/{name}/camera/depth", rr.DepthImage(millimetres.round().astype(np.uint16), meter=1000.0))
             cloud = clouds.get(name)
             if cloud is not None:
                 step = max(1, math.ceil(len(cloud.points) / RECORDING_POINTS))
-                rec.log(f"world/{name}/points", rr.Points3D(cloud.points[::step], colors=cloud.rgb[::step],
-                                                            radii=rr.Radius.ui_points(1.5)))
+                rec.log(
+                    f"world/{name}/points",
+                    rr.Points3D(cloud.points[::step], colors=cloud.rgb[::step], radii=rr.Radius.ui_points(1.5)),
+                )
         for key, values in _scalar_metrics(result).items():
             rec.log(f"metrics/{key}", rr.Scalars(values))
         rec.log("metrics/table", rr.TextDocument(metrics_markdown(result), media_type=rr.MediaType.MARKDOWN))

@@ -21,7 +21,6 @@ import numpy as np
 
 from ghost import geometry
 from ghost.visualize import colormap, to_uint8
-
 from ghost_viz.state import CLOUD_TITLES, CLOUDS, RunResult, ViewSettings
 
 MAX_CLOUD_POINTS = 320_000  # a 640x480 photo keeps every pixel; 1280x720 keeps every second one
@@ -65,7 +64,11 @@ def build_clouds(result: RunResult, *, max_points: int = MAX_CLOUD_POINTS) -> tu
     layers, K, gt = result.layers, result.K, result.gt_depth
     h, w = layers.input_size
     stride = grid_stride((h, w), max_points)
-    notes = [] if stride == 1 else [f"clouds thinned to one pixel in {stride}x{stride} (at most {max_points:,} points each)"]
+    notes = (
+        []
+        if stride == 1
+        else [f"clouds thinned to one pixel in {stride}x{stride} (at most {max_points:,} points each)"]
+    )
     grid = np.s_[::stride, ::stride]
     painted = result.sample.opaque_rgb  # the ground-truth cloud wears the painted photo where there is one
     images = {"raw": layers.rgb, "ghost": layers.composite, "gt": painted if painted is not None else layers.rgb}
@@ -122,7 +125,9 @@ def style_cloud(cloud: Cloud, view: ViewSettings, *, error_max: float) -> tuple[
             threshold = np.percentile(cloud.confidence[finite], view.min_confidence)
             keep &= ~finite | (cloud.confidence >= threshold)
     if view.color_by == "depth error" and cloud.error is not None and error_max > 0:
-        colours = colormap(cloud.error[:, None], vmin=0.0, vmax=error_max, valid=np.isfinite(cloud.error[:, None]))[:, 0]
+        colours = colormap(cloud.error[:, None], vmin=0.0, vmax=error_max, valid=np.isfinite(cloud.error[:, None]))[
+            :, 0
+        ]
     elif view.color_by == "mask":
         grey = cloud.rgb.mean(axis=1, keepdims=True).astype(np.uint8) // 2 + 64
         colours = np.where(cloud.mask[:, None], MASK_COLOUR, np.repeat(grey, 3, axis=1))
@@ -160,16 +165,31 @@ def draw_clouds(scene, clouds: dict[str, Cloud], view: ViewSettings) -> tuple[di
         cloud = clouds[name]
         points, colours = style_cloud(cloud, view, error_max=error_max)
         visible = view.show.get(name, True)
-        frames[name] = scene.add_frame(f"/clouds/{name}", show_axes=False, position=(offsets[name], 0.0, 0.0), visible=visible)
+        frames[name] = scene.add_frame(
+            f"/clouds/{name}", show_axes=False, position=(offsets[name], 0.0, 0.0), visible=visible
+        )
         if len(points) == 0:  # viser wants at least one point; an empty view is a valid answer
             points, colours = np.zeros((1, 3), np.float32), np.zeros((1, 3), np.uint8)
-        scene.add_point_cloud(f"/clouds/{name}/points", points, colours, point_size=view.point_size,
-                              point_shape="rounded", point_shading="flat")
+        scene.add_point_cloud(
+            f"/clouds/{name}/points",
+            points,
+            colours,
+            point_size=view.point_size,
+            point_shape="rounded",
+            point_shading="flat",
+        )
         h, w = cloud.size
         depth = np.median(cloud.points[:, 2]) if len(cloud.points) else 1.0
         scene.add_camera_frustum(
-            f"/clouds/{name}/frustum", fov=vertical_fov(cloud.K, h), aspect=w / h, scale=0.15 * float(depth),
-            image=cloud.texture, format="jpeg", color=(90, 90, 90), thickness=0.004 * float(depth), visible=view.frustums,
+            f"/clouds/{name}/frustum",
+            fov=vertical_fov(cloud.K, h),
+            aspect=w / h,
+            scale=0.15 * float(depth),
+            image=cloud.texture,
+            format="jpeg",
+            color=(90, 90, 90),
+            thickness=0.004 * float(depth),
+            visible=view.frustums,
         )
         scene.add_label(f"/clouds/{name}/label", CLOUD_TITLES[name], position=(0.0, -0.12 * float(depth), 0.0))
         drawn[name] = int(len(points))

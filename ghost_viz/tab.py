@@ -16,16 +16,16 @@ import math
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import CancelledError
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import viser
 
 from ghost import geometry
 from ghost.data import Sample
-
 from ghost_viz import download, export
 from ghost_viz.engine import STAGE_LABELS
 from ghost_viz.inputs import (
@@ -66,10 +66,14 @@ class Tab:
         self.app, self.client = app, client
         self.state = TabState(client.client_id)
         self.state.view.shown_points = app.shown_points
-        self.panels: Panels = make_panels(client.gui, frames=app.frame_names, view=self.state.view,
-                                          fov_deg=self.state.options.fov_deg)
-        self.recording = TabRecording(recording_path(app.session_dir, client.client_id), tab_id=client.client_id,
-                                      max_bytes=app.max_recording_bytes)
+        self.panels: Panels = make_panels(
+            client.gui, frames=app.frame_names, view=self.state.view, fov_deg=self.state.options.fov_deg
+        )
+        self.recording = TabRecording(
+            recording_path(app.session_dir, client.client_id),
+            tab_id=client.client_id,
+            max_bytes=app.max_recording_bytes,
+        )
         self.clouds: dict[str, Cloud] = {}
         self.frames: dict[str, Any] = {}
         self.last_timing: dict[str, float] = {}  # the latest upload-to-clouds latency, split by stage
@@ -92,6 +96,7 @@ class Tab:
 
     def _guarded(self, fn: Callable[..., None], failed: str = "Upload rejected") -> Callable[..., None]:
         """``fn`` as a handler whose every error becomes a notification titled ``failed`` (what failed)."""
+
         @functools.wraps(fn)
         def wrapper(*args: Any) -> None:
             if self.state.closed:
@@ -126,11 +131,25 @@ class Tab:
         if p.input.load_frame is not None:
             p.input.load_frame.on_click(g(self.on_frame, "Cannot load the frame"))
         p.input.run.on_click(g(lambda _: self.request_run(), "Cannot run"))
-        for handle in (p.input.intrinsics, p.input.fov, p.debug.gt_mask, p.debug.gt_normals, p.debug.drop_transdecomp,
-                       p.debug.drop_dafnet):
+        for handle in (
+            p.input.intrinsics,
+            p.input.fov,
+            p.debug.gt_mask,
+            p.debug.gt_normals,
+            p.debug.drop_transdecomp,
+            p.debug.drop_dafnet,
+        ):
             handle.on_update(g(self.on_options, "Cannot run"))
-        for handle in (p.view.point_size, p.view.color_by, p.view.mask_only, p.view.min_confidence, p.view.spacing,
-                       p.view.shown_points, p.view.frustums, *p.view.show.values()):
+        for handle in (
+            p.view.point_size,
+            p.view.color_by,
+            p.view.mask_only,
+            p.view.min_confidence,
+            p.view.spacing,
+            p.view.shown_points,
+            p.view.frustums,
+            *p.view.show.values(),
+        ):
             handle.on_update(g(self.on_view, "Cannot redraw"))
         p.view.reset_view.on_click(g(lambda _: self.reset_camera(), "Cannot reset the view"))
         p.export.figure.on_click(g(self.on_export_figure, "Export failed"))
@@ -174,8 +193,9 @@ class Tab:
         stem = export.safe_stem(name, "upload")
         photo = self._decode(stem, lambda: decode_image(content, stem))
         decoded = time.perf_counter() - t0
-        self.state.set_input(Sample(name=stem, rgb=photo.rgb), source="upload", notes=photo.notes,
-                             original_size=photo.original_size)
+        self.state.set_input(
+            Sample(name=stem, rgb=photo.rgb), source="upload", notes=photo.notes, original_size=photo.original_size
+        )
         self.request_run(t0=t0, extra={"decode": decoded})
 
     def _with_current(self, what: str) -> tuple[Sample, tuple[int, int]]:
@@ -310,8 +330,15 @@ class Tab:
         note.with_close_button = True
         self.panels.input.progress.value = 0.0
 
-    def show(self, result: RunResult, *, note: Any = None, t0: float | None = None, timings: dict[str, float] | None = None,
-             clouds: dict[str, Cloud] | None = None) -> None:
+    def show(
+        self,
+        result: RunResult,
+        *,
+        note: Any = None,
+        t0: float | None = None,
+        timings: dict[str, float] | None = None,
+        clouds: dict[str, Cloud] | None = None,
+    ) -> None:
         """Put a finished run on screen: clouds first (the latency that matters), then panels and the log."""
         with self._draw_lock:
             with self.state.lock:
@@ -347,16 +374,25 @@ class Tab:
             start = time.perf_counter()
             if not self.recording.log_run(result, clouds) and not self._told_recording_full:
                 self._told_recording_full = True
-                self.notify("Recording full",
-                            f"{self.recording.path.name} reached {self.recording.max_bytes / 2**20:.0f} MB: later runs "
-                            "are not recorded. Export it, then reload the tab to start a new one.",
-                            color="yellow", seconds=None)
+                self.notify(
+                    "Recording full",
+                    f"{self.recording.path.name} reached {self.recording.max_bytes / 2**20:.0f} MB: later runs "
+                    "are not recorded. Export it, then reload the tab to start a new one.",
+                    color="yellow",
+                    seconds=None,
+                )
             timings["rerun"] = time.perf_counter() - start
         if total is not None:
             self.last_timing = {"to_clouds": total, **timings}
         h, w = result.layers.input_size
-        log.info("tab %s showed run %d (%dx%d): %s", self.state.tab_id, result.index, w, h,
-                 json.dumps({k: round(v, 4) for k, v in (self.last_timing if total is not None else timings).items()}))
+        log.info(
+            "tab %s showed run %d (%dx%d): %s",
+            self.state.tab_id,
+            result.index,
+            w,
+            h,
+            json.dumps({k: round(v, 4) for k, v in (self.last_timing if total is not None else timings).items()}),
+        )
         self.panels.input.progress.value = 100.0
         if note is not None:
             head = f"Clouds in {total:.2f} s" if total is not None else "Done"
@@ -383,13 +419,18 @@ class Tab:
             p.debug.summary.content = f"**Overrides:** {overrides}  \n**Ran this time:** {reran}"
             s = result.sample
             h, w = s.size
-            truth = [n for n, v in (("mask", s.mask), ("depth", s.depth), ("normals", s.normals), ("K", s.K)) if v is not None]
+            truth = [
+                n
+                for n, v in (("mask", s.mask), ("depth", s.depth), ("normals", s.normals), ("K", s.K))
+                if v is not None
+            ]
             fov_y = math.degrees(2 * math.atan2(h / 2, result.K[1, 1]))
             notes = list(dict.fromkeys([*self.state.input_notes, *result.notes, *cloud_notes]))
             lines = [
                 f"**{s.name}** ({self.state.source}), {w}x{h}",
                 f"Ground truth: {', '.join(truth) or 'none'}",
-                f"K from {result.K_source}: fx {result.K[0, 0]:.1f}, fy {result.K[1, 1]:.1f} (vertical FOV {fov_y:.1f}°)",
+                f"K from {result.K_source}: fx {result.K[0, 0]:.1f}, fy {result.K[1, 1]:.1f} "
+                f"(vertical FOV {fov_y:.1f}°)",
                 f"Depth model: {self.app.engine.depth_name}",
                 *[f"- {n}" for n in notes],
             ]
@@ -429,7 +470,8 @@ class Tab:
                 if self.clouds:
                     self.frames, drawn = draw_clouds(self.client.scene, self.clouds, self.state.view)
                     self.panels.view.note.content = "Points: " + ", ".join(
-                        f"{CLOUD_TITLES[n]} {c:,}" for n, c in drawn.items())
+                        f"{CLOUD_TITLES[n]} {c:,}" for n, c in drawn.items()
+                    )
         finally:
             self._draw_lock.release()
 

@@ -41,19 +41,27 @@ _CANVAS_PIXELS_JS = """
 """
 
 # Fraction of the 3D canvas that is drawn (not the white background), sampled every 4th pixel.
-CANVAS_DRAWN_JS = "() => {" + _CANVAS_PIXELS_JS + """
+CANVAS_DRAWN_JS = (
+    "() => {"
+    + _CANVAS_PIXELS_JS
+    + """
   let drawn = 0;
   for (let i = 0; i < d.length; i += 16) if (d[i+3] > 0 && (d[i] < 235 || d[i+1] < 235 || d[i+2] < 235)) drawn++;
   return drawn / (d.length / 16);
 }"""
+)
 
 # A cheap fingerprint of the 3D canvas (every 64th pixel summed with its index): it changes when new
 # clouds are drawn, and lets a benchmark time when they reached the screen.
-CANVAS_SIGNATURE_JS = "() => {" + _CANVAS_PIXELS_JS + """
+CANVAS_SIGNATURE_JS = (
+    "() => {"
+    + _CANVAS_PIXELS_JS
+    + """
   let sum = 0;
   for (let i = 0; i < d.length; i += 256) sum = (sum + d[i] * (i % 9973) + d[i+1]) % 1000000007;
   return sum;
 }"""
+)
 
 
 def close_webgl_warning(page) -> None:
@@ -213,7 +221,10 @@ def serve(folder: Path, *args: str, threads: int | None = None, timeout: float =
     with log_path.open("wb") as log_file:
         process = subprocess.Popen(
             [sys.executable, "-m", "ghost_viz.app", "--port", "0", "--session-dir", str(session_dir), *args],
-            stdout=log_file, stderr=subprocess.STDOUT, env=env)
+            stdout=log_file,
+            stderr=subprocess.STDOUT,
+            env=env,
+        )
     deadline = time.monotonic() + timeout
     while True:
         found = re.search(r"GHOST-Viz: http://[^:]+:(\d+)/", log_path.read_text(errors="replace"))
@@ -257,8 +268,15 @@ class WireClient:
         self.messages: list[dict] = []
         self._changed = threading.Condition()
         sock = socket.create_connection(("127.0.0.1", port), timeout=timeout)
-        self.ws = connect(f"ws://{host or f'127.0.0.1:{port}'}/", sock=sock, origin=origin, open_timeout=timeout,
-                          subprotocols=[f"viser-v{viser.__version__}"], max_size=None, compression=None)
+        self.ws = connect(
+            f"ws://{host or f'127.0.0.1:{port}'}/",
+            sock=sock,
+            origin=origin,
+            open_timeout=timeout,
+            subprotocols=[f"viser-v{viser.__version__}"],
+            max_size=None,
+            compression=None,
+        )
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
 
@@ -290,9 +308,19 @@ class WireClient:
         """The message after which viser counts the client as connected (and the app opens its tab)."""
         from viser import _messages
 
-        self.send(_messages.ViewerCameraMessage(
-            wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.0, 0.0, -1.0), fov=1.0, near=0.01, far=100.0, image_height=480,
-            image_width=640, look_at=(0.0, 0.0, 0.0), up_direction=(0.0, -1.0, 0.0)))
+        self.send(
+            _messages.ViewerCameraMessage(
+                wxyz=(1.0, 0.0, 0.0, 0.0),
+                position=(0.0, 0.0, -1.0),
+                fov=1.0,
+                near=0.01,
+                far=100.0,
+                image_height=480,
+                image_width=640,
+                look_at=(0.0, 0.0, 0.0),
+                up_direction=(0.0, -1.0, 0.0),
+            )
+        )
 
     def wait_for(self, predicate, timeout: float = 30.0, start: int = 0) -> dict:
         """The first message from index ``start`` on for which ``predicate(message)`` holds."""
@@ -309,8 +337,9 @@ class WireClient:
 
     def upload_button(self, label: str, timeout: float = 60.0) -> str:
         """The uuid of the upload button labelled ``label`` (waits for the tab to be built)."""
-        message = self.wait_for(lambda m: m.get("type") == "GuiUploadButtonMessage" and m["props"]["label"] == label,
-                                timeout)
+        message = self.wait_for(
+            lambda m: m.get("type") == "GuiUploadButtonMessage" and m["props"]["label"] == label, timeout
+        )
         return message["uuid"]
 
     def click(self, label: str, timeout: float = 60.0) -> None:
@@ -327,8 +356,11 @@ class WireClient:
         deadline = time.monotonic() + timeout
         while True:
             with self._changed:
-                parts = {m["part_index"]: m["content"] for m in self.messages[start:]
-                         if m.get("type") == "FileTransferPart" and m["transfer_uuid"] == transfer}
+                parts = {
+                    m["part_index"]: m["content"]
+                    for m in self.messages[start:]
+                    if m.get("type") == "FileTransferPart" and m["transfer_uuid"] == transfer
+                }
                 if len(parts) == count:
                     return head["filename"], b"".join(parts[i] for i in range(count))
                 if time.monotonic() > deadline:
@@ -338,12 +370,21 @@ class WireClient:
     def notification(self, title_start: str, timeout: float = 60.0, start: int = 0) -> dict:
         """The props of the first notification shown or updated with a title starting ``title_start``."""
         kinds = ("NotificationShowMessage", "NotificationUpdateMessage")
-        message = self.wait_for(lambda m: m.get("type") in kinds and m["props"]["title"].startswith(title_start),
-                                timeout, start)
+        message = self.wait_for(
+            lambda m: m.get("type") in kinds and m["props"]["title"].startswith(title_start), timeout, start
+        )
         return message["props"]
 
-    def upload(self, button: str, filename: str, data: bytes, *, declared: int | None = None,
-               part_bytes: int = 512 * 1024, parts: list[bytes] | None = None) -> str:
+    def upload(
+        self,
+        button: str,
+        filename: str,
+        data: bytes,
+        *,
+        declared: int | None = None,
+        part_bytes: int = 512 * 1024,
+        parts: list[bytes] | None = None,
+    ) -> str:
         """Upload ``data`` in parts the way viser's browser client does; returns the transfer's uuid.
 
         ``declared`` (the size announced) and ``parts`` (what is actually sent) let a test lie about both.
@@ -354,12 +395,22 @@ class WireClient:
 
         parts = parts if parts is not None else [data[i : i + part_bytes] for i in range(0, len(data), part_bytes)]
         transfer = uuid.uuid4().hex
-        self.send(_messages.FileTransferStartUpload(
-            source_component_uuid=button, transfer_uuid=transfer, filename=filename, mime_type="image/png",
-            part_count=len(parts), size_bytes=len(data) if declared is None else declared))
+        self.send(
+            _messages.FileTransferStartUpload(
+                source_component_uuid=button,
+                transfer_uuid=transfer,
+                filename=filename,
+                mime_type="image/png",
+                part_count=len(parts),
+                size_bytes=len(data) if declared is None else declared,
+            )
+        )
         for index, part in enumerate(parts):
-            self.send(_messages.FileTransferPart(source_component_uuid=button, transfer_uuid=transfer,
-                                                 part_index=index, content=part))
+            self.send(
+                _messages.FileTransferPart(
+                    source_component_uuid=button, transfer_uuid=transfer, part_index=index, content=part
+                )
+            )
         return transfer
 
     def close(self) -> None:

@@ -54,14 +54,26 @@ class UploadLimits:
     def on_start(self, client_id: int, message: _messages.FileTransferStartUpload) -> None:
         name = safe_stem(message.filename, "the upload")
         if message.size_bytes > MAX_UPLOAD_BYTES:
-            self._drop(message.transfer_uuid, message.source_component_uuid, message.size_bytes,
-                       f"{name} is {message.size_bytes / 2**20:.0f} MB; the limit is {MAX_UPLOAD_BYTES / 2**20:.0f} MB")
+            self._drop(
+                message.transfer_uuid,
+                message.source_component_uuid,
+                message.size_bytes,
+                f"{name} is {message.size_bytes / 2**20:.0f} MB; the limit is {MAX_UPLOAD_BYTES / 2**20:.0f} MB",
+            )
         elif message.part_count > MAX_PARTS:
-            self._drop(message.transfer_uuid, message.source_component_uuid, message.size_bytes,
-                       f"{name} is sent in {message.part_count:,} parts; at most {MAX_PARTS:,} are accepted")
+            self._drop(
+                message.transfer_uuid,
+                message.source_component_uuid,
+                message.size_bytes,
+                f"{name} is sent in {message.part_count:,} parts; at most {MAX_PARTS:,} are accepted",
+            )
         elif len(self.uploads) > MAX_TRANSFERS:
-            self._drop(message.transfer_uuid, message.source_component_uuid, message.size_bytes,
-                       f"{name}: {MAX_TRANSFERS} uploads are already under way in this tab; wait for them")
+            self._drop(
+                message.transfer_uuid,
+                message.source_component_uuid,
+                message.size_bytes,
+                f"{name}: {MAX_TRANSFERS} uploads are already under way in this tab; wait for them",
+            )
 
     def on_part(self, client_id: int, message: _messages.FileTransferPart) -> None:
         state = self.uploads.get(message.transfer_uuid)
@@ -70,21 +82,34 @@ class UploadLimits:
         received, declared = state.get("transferred_bytes", 0), state.get("total_bytes", 0)
         name = safe_stem(str(state.get("filename", "")), "the upload")
         if received > min(declared, MAX_UPLOAD_BYTES):
-            self._drop(message.transfer_uuid, message.source_component_uuid, declared,
-                       f"{name} sent {received / 2**20:.1f} MB but declared {declared / 2**20:.1f} MB")
+            self._drop(
+                message.transfer_uuid,
+                message.source_component_uuid,
+                declared,
+                f"{name} sent {received / 2**20:.1f} MB but declared {declared / 2**20:.1f} MB",
+            )
             return
         buffered = sum(s.get("transferred_bytes", 0) for s in list(self.uploads.values()))
         if buffered > MAX_BUFFERED_BYTES:
-            self._drop(message.transfer_uuid, message.source_component_uuid, declared,
-                       f"{name}: this tab's unfinished uploads hold {buffered / 2**20:.0f} MB; "
-                       f"the limit is {MAX_BUFFERED_BYTES / 2**20:.0f} MB")
+            self._drop(
+                message.transfer_uuid,
+                message.source_component_uuid,
+                declared,
+                f"{name}: this tab's unfinished uploads hold {buffered / 2**20:.0f} MB; "
+                f"the limit is {MAX_BUFFERED_BYTES / 2**20:.0f} MB",
+            )
 
     def _drop(self, transfer_uuid: str, component_uuid: str | None, declared: int, why: str) -> None:
         self.uploads.pop(transfer_uuid, None)
         self.dropped.append(why)
         log.info("upload dropped: %s", why)
         if component_uuid is not None:  # the browser's spinner waits for transferred == total
-            self.connection.queue_message(_messages.FileTransferPartAck(
-                source_component_uuid=component_uuid, transfer_uuid=transfer_uuid,
-                transferred_bytes=declared, total_bytes=declared))
+            self.connection.queue_message(
+                _messages.FileTransferPartAck(
+                    source_component_uuid=component_uuid,
+                    transfer_uuid=transfer_uuid,
+                    transferred_bytes=declared,
+                    total_bytes=declared,
+                )
+            )
         self.notify("Upload rejected", why)

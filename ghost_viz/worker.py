@@ -50,7 +50,9 @@ class ModelQueue:
         self._thread = threading.Thread(target=self._loop, name=name, daemon=True)
         self._thread.start()
 
-    def submit(self, fn: Callable[[], Any], *, owner: object = None, on_position: Callable[[int], None] | None = None) -> Future:
+    def submit(
+        self, fn: Callable[[], Any], *, owner: object = None, on_position: Callable[[int], None] | None = None
+    ) -> Future:
         job = _Job(fn, owner, on_position)
         with self._cv:
             if self._closed:

@@ -33,7 +33,7 @@ def main() -> None:
     parser.add_argument("--depth", default="mono-lite", help="depth model name (as for ghost eval)")
     args = parser.parse_args()
     model = get_depth_model(args.depth)
-    print(f"| data | frames | median predicted / true depth | per frame (first 6) |\n|---|---:|---:|---|")
+    print("| data | frames | median predicted / true depth | per frame (first 6) |\n|---|---:|---:|---|")
     for data in args.data:
         ratios = scale_ratios(data, model)
         print(f"| {data} | {len(ratios)} | {np.median(ratios):.2f} | {', '.join(f'{r:.2f}' for r in ratios[:6])} |")

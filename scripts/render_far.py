@@ -17,6 +17,7 @@ computed from.
 
 Needs the renderer's own dependencies (its docstring), not the project's.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -45,8 +46,14 @@ def move_camera_back(rs, low: float, high: float) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--renderer", type=Path, required=True, help="path of render_scenes.py")
-    parser.add_argument("--distance-scale", type=float, nargs=2, default=(1.3, 2.3), metavar=("LO", "HI"),
-                        help="the camera's distance from its target is multiplied by U(LO, HI) per scene")
+    parser.add_argument(
+        "--distance-scale",
+        type=float,
+        nargs=2,
+        default=(1.3, 2.3),
+        metavar=("LO", "HI"),
+        help="the camera's distance from its target is multiplied by U(LO, HI) per scene",
+    )
     args, renderer_args = parser.parse_known_args()
     low, high = args.distance_scale
     if not 0 < low <= high:

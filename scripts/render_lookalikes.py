@@ -19,6 +19,7 @@ occupied spots, and `build_scenes` to add the look-alikes after the original sce
 
 Needs the renderer's own dependencies (its docstring), not the project's.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -41,11 +42,17 @@ def lookalike_bsdf(rs, rng) -> dict:
         return {"type": "diffuse", "reflectance": rs.bitmap(rs.any_texture(rng, 256), float(rng.uniform(1, 4)))}
     if finish < 0.8:
         # half plain (ceramic, painted plastic), half textured (labels, printed packaging)
-        colour = ({"type": "rgb", "value": rng.uniform(0.05, 0.95, 3).tolist()} if rng.uniform() < 0.5
-                  else rs.bitmap(rs.any_texture(rng, 256), float(rng.uniform(1, 4))))
+        colour = (
+            {"type": "rgb", "value": rng.uniform(0.05, 0.95, 3).tolist()}
+            if rng.uniform() < 0.5
+            else rs.bitmap(rs.any_texture(rng, 256), float(rng.uniform(1, 4)))
+        )
         return {"type": "roughplastic", "diffuse_reflectance": colour, "alpha": float(rng.uniform(0.02, 0.3))}
-    return {"type": "roughconductor", "material": str(rng.choice(["Al", "Cr", "Cu", "Au"])),
-            "alpha": float(rng.uniform(0.05, 0.35))}
+    return {
+        "type": "roughconductor",
+        "material": str(rng.choice(["Al", "Cr", "Cu", "Au"])),
+        "alpha": float(rng.uniform(0.05, 0.35)),
+    }
 
 
 def add_lookalikes(rs, min_count: int, max_count: int) -> None:

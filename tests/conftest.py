@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
+
 def _find_shared_data() -> Path:
     """GHOST_SHARED_DATA, else the workplace's shared/data beside this checkout, else /work/shared/data."""
     if "GHOST_SHARED_DATA" in os.environ:

@@ -22,12 +22,13 @@ from ghost_viz.testing import CANVAS_DRAWN_JS, CHROMIUM, CHROMIUM_FLAGS, random_
 
 pytestmark = pytest.mark.slow
 if not Path(CHROMIUM).exists():
-    pytest.skip(f"{CHROMIUM} is missing: install Debian's chromium (apt-get install -y chromium)", allow_module_level=True)
+    pytest.skip(
+        f"{CHROMIUM} is missing: install Debian's chromium (apt-get install -y chromium)", allow_module_level=True
+    )
 from playwright.sync_api import sync_playwright  # noqa: E402 - a missing playwright is an error, not a skip
 
 PHOTO = "000000123-transparent-rgb-img.jpg"
 TIMEOUT = 180.0  # seconds; two shared cores can be very busy
-
 
 
 @pytest.fixture(scope="module")
@@ -36,8 +37,9 @@ def app(tmp_path_factory, cleargrasp_real_dir):
 
     engine = random_engine(tmp_path_factory.mktemp("weights"))
     # Fewer points than the default keep SwiftShader (software WebGL) quick on two cores.
-    app = GhostVizApp(engine, port=0, data=cleargrasp_real_dir, session_dir=tmp_path_factory.mktemp("sessions"),
-                      max_points=120_000)
+    app = GhostVizApp(
+        engine, port=0, data=cleargrasp_real_dir, session_dir=tmp_path_factory.mktemp("sessions"), max_points=120_000
+    )
     wait_http(f"http://127.0.0.1:{app.port}/")
     yield app
     app.stop()
@@ -47,8 +49,12 @@ def app(tmp_path_factory, cleargrasp_real_dir):
 def page(tmp_path):
     with sync_playwright() as p:
         context = p.chromium.launch_persistent_context(
-            str(tmp_path / "profile"), executable_path=CHROMIUM, headless=True, args=CHROMIUM_FLAGS,
-            viewport={"width": 1400, "height": 900})
+            str(tmp_path / "profile"),
+            executable_path=CHROMIUM,
+            headless=True,
+            args=CHROMIUM_FLAGS,
+            viewport={"width": 1400, "height": 900},
+        )
         context.set_default_timeout(TIMEOUT * 1000)
         yield context.pages[0] if context.pages else context.new_page()
         context.close()
@@ -77,8 +83,9 @@ def test_upload_a_cleargrasp_frame_in_a_real_browser(app, page, cleargrasp_real_
     # The hidden <input type=file> sits right before its button.
     upload.locator("xpath=preceding-sibling::input[@type='file']").set_input_files(str(cleargrasp_real_dir / PHOTO))
     with tab.shown:
-        assert tab.shown.wait_for(lambda: tab.state.result.sample.name == Path(PHOTO).stem and tab.last_timing,
-                                  timeout=TIMEOUT), "the upload's run never finished"
+        assert tab.shown.wait_for(
+            lambda: tab.state.result.sample.name == Path(PHOTO).stem and tab.last_timing, timeout=TIMEOUT
+        ), "the upload's run never finished"
     result = tab.state.result
     assert result.layers.input_size == (720, 1280) and tab.state.source == "upload"
     assert {"raw", "ghost"} <= set(tab.frames) and len(tab.clouds["raw"].points) > 50_000
@@ -86,8 +93,10 @@ def test_upload_a_cleargrasp_frame_in_a_real_browser(app, page, cleargrasp_real_
 
     # The GHOST layers reached the page as images, and the clouds the canvas.
     page.get_by_role("tab", name="Layers").click()
-    page.wait_for_function("() => [...document.images].filter(i => i.src.startsWith('blob:') && i.naturalWidth > 0).length >= 10",
-                           polling=500)
+    page.wait_for_function(
+        "() => [...document.images].filter(i => i.src.startsWith('blob:') && i.naturalWidth > 0).length >= 10",
+        polling=500,
+    )
     page.get_by_role("tab", name="Input").click()
     page.wait_for_function(f"() => ({CANVAS_DRAWN_JS})() > 0.05", polling=500)
     shot = Path(os.environ.get("GHOST_VIZ_ARTIFACTS", tmp_path)) / "e2e-app.png"  # CI may keep it as an artifact

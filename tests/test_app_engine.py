@@ -14,11 +14,11 @@ import pytest
 from ghost import geometry
 from ghost.data import Sample
 from ghost.downstream import DepthPrediction
+from ghost.layers import GhostLayers
 from ghost_viz import export, scene
 from ghost_viz.engine import Engine
 from ghost_viz.rerun_log import TabRecording
 from ghost_viz.state import RunOptions, ViewSettings
-from ghost.layers import GhostLayers
 
 H, W = 96, 128
 
@@ -37,7 +37,9 @@ class CountingDepth:
         depth = (1.0 + 0.2 * rgb.mean(axis=2)).astype(np.float32)
         if not self.metric:
             depth = 3.0 * depth + 2.0
-        return DepthPrediction(depth=depth, K=self.K, confidence=rgb.mean(axis=2).astype(np.float32), metric=self.metric)
+        return DepthPrediction(
+            depth=depth, K=self.K, confidence=rgb.mean(axis=2).astype(np.float32), metric=self.metric
+        )
 
 
 class StubPipeline:
@@ -225,8 +227,14 @@ def test_recording_holds_every_run_after_each_flush(truth_result, tmp_path):
         recording.log_run(dataclasses.replace(truth_result, index=index), clouds)
     # Not closed: this is what a killed server leaves behind.
     printed = _rrd_print(tmp_path / "tab.rrd")
-    for entity in ("/layers/composite", "/world/raw/camera/depth", "/world/ghost/points", "/world/gt/camera",
-                   "/metrics/raw/rmse", "/input/rgb"):
+    for entity in (
+        "/layers/composite",
+        "/world/raw/camera/depth",
+        "/world/ghost/points",
+        "/world/gt/camera",
+        "/metrics/raw/rmse",
+        "/input/rgb",
+    ):
         assert entity in printed, entity
     recording.close()
 
@@ -250,8 +258,14 @@ def test_the_app_and_ghost_eval_score_a_frame_alike():
     mask[100:250, 150:350] = True
     v, u = np.mgrid[0:h, 0:w].astype(np.float32)
     depth = 1.0 + 0.001 * u + 0.0005 * v + 0.05 * np.sin(u / 9.0) * mask
-    sample = Sample(name="same", rgb=rgb, mask=mask, depth=depth.astype(np.float32), K=K,
-                    normals=geometry.normals_from_depth(depth, K))
+    sample = Sample(
+        name="same",
+        rgb=rgb,
+        mask=mask,
+        depth=depth.astype(np.float32),
+        K=K,
+        normals=geometry.normals_from_depth(depth, K),
+    )
     app = Engine(StubPipeline(), CountingDepth()).compute(sample, RunOptions(), {}, index=1).metrics
     table, _ = evaluate_frame(sample, CountingDepth(), StubPipeline(), align="none")
     for row in ("raw", "ghost"):

@@ -95,7 +95,7 @@ def test_unsupported_files_are_refused_by_magic_bytes(data, message):
 @pytest.mark.parametrize("cut", [1, 0.5])
 def test_truncated_jpeg_is_an_error_and_the_next_upload_works(cut):
     data = _pil_bytes(Image.fromarray(_rgb8(64, 64)), "JPEG")
-    broken = data[: -1] if cut == 1 else data[: len(data) // 2]
+    broken = data[:-1] if cut == 1 else data[: len(data) // 2]
     with pytest.raises(UploadError, match="not a readable JPEG"):
         inputs.decode_image(broken, "cut.jpg")
     rgb = inputs.decode_image(data, "whole.jpg").rgb
@@ -104,11 +104,17 @@ def test_truncated_jpeg_is_an_error_and_the_next_upload_works(cut):
 
 def _png_declaring(width: int, height: int) -> bytes:
     """A tiny PNG whose header claims width x height (a decompression bomb's shape)."""
+
     def chunk(kind: bytes, body: bytes) -> bytes:
         return len(body).to_bytes(4, "big") + kind + body + zlib.crc32(kind + body).to_bytes(4, "big")
 
     header = width.to_bytes(4, "big") + height.to_bytes(4, "big") + bytes([8, 2, 0, 0, 0])
-    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(b"\x00" * 64)) + chunk(b"IEND", b"")
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", header)
+        + chunk(b"IDAT", zlib.compress(b"\x00" * 64))
+        + chunk(b"IEND", b"")
+    )
 
 
 def test_decompression_bomb_is_refused_from_its_header():
@@ -182,7 +188,9 @@ def test_bad_intrinsics_are_refused(text):
 def test_large_photo_is_shrunk_with_its_intrinsics():
     from ghost.geometry import intrinsics_matrix
 
-    sample = Sample(name="big", rgb=np.zeros((1080, 1920, 3), np.float32), K=intrinsics_matrix(1000, 1000, 959.5, 539.5))
+    sample = Sample(
+        name="big", rgb=np.zeros((1080, 1920, 3), np.float32), K=intrinsics_matrix(1000, 1000, 959.5, 539.5)
+    )
     small, notes = inputs.fit_for_models(sample, max_side=1280)
     assert small.size == (720, 1280) and notes
     np.testing.assert_allclose(small.K[0, 0], 1000 * 1280 / 1920)

@@ -89,8 +89,13 @@ def test_ground_truth_uploads_add_metrics_without_rerunning_the_models(tab):
     assert result.metrics is not None and result.recomputed == ()
     assert "gt" in tab.clouds and p.layers.images["error_ghost"].visible
     assert "RMSE" in p.metrics.content
-    _upload(tab, p.input.intrinsics_file, "k.json", b'{"fx": 70, "fy": 70, "cx": 39.5, "cy": 29.5}',
-            tab._guarded(tab.on_intrinsics))
+    _upload(
+        tab,
+        p.input.intrinsics_file,
+        "k.json",
+        b'{"fx": 70, "fy": 70, "cx": 39.5, "cy": 29.5}',
+        tab._guarded(tab.on_intrinsics),
+    )
     assert tab.state.result.K_source == "frame" and tab.state.result.K[0, 0] == 70
     # A mask of another view is refused, the tab keeps its input.
     wrong = io.BytesIO()
@@ -114,7 +119,9 @@ def test_debug_switches_and_view_controls(tab):
     assert len(tab.client.notifications) == before  # a view change runs no model
     tab.panels.view.spacing.value = 1.5
     tab.on_view(type("E", (), {"client": tab.client})())
-    assert not tab._auto_spacing and tab.frames["ghost"].position[0] - tab.frames["raw"].position[0] == pytest.approx(1.5)
+    assert not tab._auto_spacing and tab.frames["ghost"].position[0] - tab.frames["raw"].position[0] == pytest.approx(
+        1.5
+    )
 
 
 def test_exports_are_downloads(tab):
@@ -136,8 +143,14 @@ def test_exports_are_downloads(tab):
 def test_tabs_keep_their_own_results_and_closing_frees_them(app):
     clients = [FakeClient(app.server, client_id=500 + i) for i in range(2)]
     tabs = [Tab(app, c) for c in clients]
-    threads = [threading.Thread(target=lambda t=t, i=i: _upload(t, t.panels.input.photo, f"tab{i}.png", _png(seed=i),
-                                                                   t._guarded(t.on_photo))) for i, t in enumerate(tabs)]
+    threads = [
+        threading.Thread(
+            target=lambda t=t, i=i: _upload(
+                t, t.panels.input.photo, f"tab{i}.png", _png(seed=i), t._guarded(t.on_photo)
+            )
+        )
+        for i, t in enumerate(tabs)
+    ]
     for thread in threads:
         thread.start()
     for thread in threads:
@@ -202,7 +215,9 @@ def test_a_failing_model_is_reported_and_the_tab_keeps_its_run(app, tab, monkeyp
     assert tab.state.result.layers.overrides == {"dafnet": "skipped"}
 
 
-@pytest.mark.parametrize("path", ["/../../../../etc/passwd", "/..%2f..%2f..%2fetc%2fpasswd", "/%2e%2e/%2e%2e/etc/passwd"])
+@pytest.mark.parametrize(
+    "path", ["/../../../../etc/passwd", "/..%2f..%2f..%2fetc%2fpasswd", "/%2e%2e/%2e%2e/etc/passwd"]
+)
 def test_the_server_serves_no_file_outside_its_client(app, path):
     import http.client
 
@@ -221,7 +236,12 @@ def test_progress_names_each_network_as_it_starts(app):
     seen = []
     sample = demo_sample(48, 64)
     app.engine.pipeline.clear_cache()  # an earlier test ran this frame: its stages would be reused
-    app.engine.compute(sample, __import__("ghost_viz.state").state.RunOptions(), {}, index=1,
-                       progress=lambda stage, done: seen.append(stage))
+    app.engine.compute(
+        sample,
+        __import__("ghost_viz.state").state.RunOptions(),
+        {},
+        index=1,
+        progress=lambda stage, done: seen.append(stage),
+    )
     assert seen[:2] == ["GHOST pipeline", "Backbone"]
     assert {"TransDINO", "TransDecomp", "DAF-Net", "GeoSemTransNet", "Depth (raw)", "Depth (GHOST)"} <= set(seen)

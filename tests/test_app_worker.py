@@ -43,6 +43,7 @@ def test_jobs_run_one_at_a_time_in_order(queue):
                 running[0] -= 1
                 seen.append(i)
             return i
+
         return run
 
     futures = [queue.submit(job(i)) for i in range(4)]

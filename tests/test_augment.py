@@ -92,8 +92,15 @@ def test_wide_crops_squeeze_the_frame_as_the_pipeline_squeezes_a_16_9_photo():
     batch = {"rgb": torch.rand(1, 3, h, w), "mask": torch.zeros(1, 1, h, w), "K": K}
     fx_over_fy = []
     for seed in range(40):
-        out = augment_batch(batch, (96, 128), torch.Generator().manual_seed(seed), min_crop=1.0, max_aspect=16 / 9,
-                            flip=False, jitter=0.0)
+        out = augment_batch(
+            batch,
+            (96, 128),
+            torch.Generator().manual_seed(seed),
+            min_crop=1.0,
+            max_aspect=16 / 9,
+            flip=False,
+            jitter=0.0,
+        )
         assert out["rgb"].shape == (1, 3, 96, 128)
         fx_over_fy.append(float(out["K"][0, 0, 0] / out["K"][0, 1, 1]))
     assert max(fx_over_fy) == pytest.approx(1.0, abs=0.05)

@@ -10,8 +10,12 @@ from ghost.backbones import IMAGENET_MEAN, IMAGENET_STD, LiteBackbone, load_dino
 @pytest.fixture(scope="module")
 def tiny_dinov3_dir(tmp_path_factory):
     config = DINOv3ViTConfig(
-        hidden_size=32, intermediate_size=64, num_hidden_layers=4, num_attention_heads=2,
-        num_register_tokens=4, image_size=64,
+        hidden_size=32,
+        intermediate_size=64,
+        num_hidden_layers=4,
+        num_attention_heads=2,
+        num_register_tokens=4,
+        image_size=64,
     )
     torch.manual_seed(0)
     path = tmp_path_factory.mktemp("dinov3")

@@ -30,8 +30,12 @@ def test_manifest_describes_untrained_lite_weights(lite_dir):
 def test_round_trip_is_bit_exact(lite_dir, tmp_path):
     backbone, networks, manifest = load_stages(lite_dir)
     copy = save_stages(
-        tmp_path / "copy", size="lite", backbone_spec=manifest["backbone"], backbone=backbone,
-        networks=networks, provenance=manifest["provenance"],
+        tmp_path / "copy",
+        size="lite",
+        backbone_spec=manifest["backbone"],
+        backbone=backbone,
+        networks=networks,
+        provenance=manifest["provenance"],
     )
     for name in ["backbone", *NETWORKS]:
         a = load_file(str(lite_dir / f"{name}.safetensors"))
@@ -125,8 +129,12 @@ def test_pretrained_resnet_path_is_not_needed_to_reload(tmp_path):
     backbone, networks, manifest = load_stages(init_weights(tmp_path / "w", size="lite"))
     networks["transdino"] = TransDINO(dataclasses.replace(base, resnet_weights=str(resnet_dir)))
     saved = save_stages(
-        tmp_path / "trained", size="lite", backbone_spec=manifest["backbone"], backbone=backbone,
-        networks=networks, provenance=manifest["provenance"],
+        tmp_path / "trained",
+        size="lite",
+        backbone_spec=manifest["backbone"],
+        backbone=backbone,
+        networks=networks,
+        provenance=manifest["provenance"],
     )
     shutil.rmtree(resnet_dir)
     assert json.loads((saved / "manifest.json").read_text())["stages"]["transdino"]["config"]["resnet_weights"] is None

@@ -23,8 +23,16 @@ def weights(tmp_path_factory):
 
 
 EXPECTED = {
-    "rgb.png", "mask.png", "alpha.png", "foreground.png", "normal.png", "confidence.png",
-    "textured.png", "composite.png", "layers.npz", "figure.png",
+    "rgb.png",
+    "mask.png",
+    "alpha.png",
+    "foreground.png",
+    "normal.png",
+    "confidence.png",
+    "textured.png",
+    "composite.png",
+    "layers.npz",
+    "figure.png",
 }
 
 

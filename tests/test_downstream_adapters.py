@@ -118,15 +118,17 @@ def test_an_8_bit_photo_reaches_each_model_on_the_unit_scale(module: str) -> Non
 def test_mono_lite_reads_an_8_bit_photo_on_the_unit_scale() -> None:
     model = get_depth_model("mono-lite")
     photo = np.random.default_rng(6).integers(0, 256, (H, W, 3)).astype(np.uint8)
-    np.testing.assert_allclose(model.predict(photo).depth, model.predict(photo.astype(np.float32) / 255).depth,
-                               rtol=1e-6)
+    np.testing.assert_allclose(
+        model.predict(photo).depth, model.predict(photo.astype(np.float32) / 255).depth, rtol=1e-6
+    )
 
 
 def test_listing_models_imports_no_adapter_and_no_torch() -> None:
     code = (
         "import sys, ghost.downstream as d; names = d.available_depth_models();"
         "assert {'moge2', 'da3', 'depth-pro', 'metric3d-v2', 'vggt', 'file'} <= set(names), names;"
-        "heavy = ('torch', 'moge', 'depth_anything_3', 'vggt', 'depth_pro', 'ghost.downstream.moge2', 'ghost.downstream.da3');"
+        "heavy = ('torch', 'moge', 'depth_anything_3', 'vggt', 'depth_pro', "
+        "'ghost.downstream.moge2', 'ghost.downstream.da3');"
         "bad = [m for m in sys.modules if m.split('.')[0] in heavy or m in heavy];"
         "assert not bad, bad"
     )
@@ -169,7 +171,14 @@ class MoGeStandIn(nn.Module):
         self.scale_head = nn.Linear(1, 1)
 
     def infer(
-        self, image, num_tokens=None, resolution_level=9, force_projection=True, apply_mask=True, fov_x=None, use_fp16=True
+        self,
+        image,
+        num_tokens=None,
+        resolution_level=9,
+        force_projection=True,
+        apply_mask=True,
+        fov_x=None,
+        use_fp16=True,
     ):
         assert image.ndim == 3 and image.shape[0] == 3 and 0 <= image.min() and image.max() <= 1
         h, w = image.shape[1:]
@@ -199,8 +208,10 @@ def test_moge2_against_stand_in(tmp_path, monkeypatch) -> None:
 def _tiny_moge_config() -> dict:
     def stack(dim_in, dim_out):
         return {
-            "dim_in": dim_in, "dim_out": dim_out, "dim_res_blocks": [64, 32, 32, 16, 16], "num_res_blocks": [0, 1, 1, 1, 0],
-            "res_block_in_norm": "none", "res_block_hidden_norm": "none", "resamplers": ["conv_transpose"] * 3 + ["bilinear"],
+            "dim_in": dim_in, "dim_out": dim_out,
+            "dim_res_blocks": [64, 32, 32, 16, 16], "num_res_blocks": [0, 1, 1, 1, 0],
+            "res_block_in_norm": "none", "res_block_hidden_norm": "none",
+            "resamplers": ["conv_transpose"] * 3 + ["bilinear"],
         }  # fmt: skip
 
     heads = [64, 32, 32, 16, 16]
@@ -484,7 +495,11 @@ def _vggt_modules() -> dict[str, types.ModuleType]:
             assert h % 14 == 0 and w % 14 == 0 and max(h, w) == 518 and 0 <= images.min() and images.max() <= 1
             fov = 2 * math.atan(0.5 / 0.8)  # fx = 0.8 w
             pose = torch.tensor([0, 0, 0, 0, 0, 0, 1, fov, fov], dtype=torch.float32).expand(1, s, 9)
-            return {"depth": torch.full((1, s, h, w, 1), 4.0), "depth_conf": torch.full((1, s, h, w), 1.5), "pose_enc": pose}
+            return {
+                "depth": torch.full((1, s, h, w, 1), 4.0),
+                "depth_conf": torch.full((1, s, h, w), 1.5),
+                "pose_enc": pose,
+            }
 
     def pose_encoding_to_extri_intri(pose_encoding, image_size_hw):
         h, w = image_size_hw
@@ -496,7 +511,9 @@ def _vggt_modules() -> dict[str, types.ModuleType]:
 
     return {
         "vggt__models__vggt": _module("vggt.models.vggt", VGGT=VGGT),
-        "vggt__utils__pose_enc": _module("vggt.utils.pose_enc", pose_encoding_to_extri_intri=pose_encoding_to_extri_intri),
+        "vggt__utils__pose_enc": _module(
+            "vggt.utils.pose_enc", pose_encoding_to_extri_intri=pose_encoding_to_extri_intri
+        ),
     }
 
 

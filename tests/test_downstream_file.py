@@ -9,8 +9,14 @@ import numpy as np
 import pytest
 
 from ghost.data.io import write_depth
-from ghost.downstream import DepthModel, DepthPrediction, available_depth_models, get_depth_model, register_depth_model
-from ghost.downstream import registry
+from ghost.downstream import (
+    DepthModel,
+    DepthPrediction,
+    available_depth_models,
+    get_depth_model,
+    register_depth_model,
+    registry,
+)
 from ghost.downstream.file import FileDepthModel
 
 RGB = np.zeros((4, 6, 3), np.float32)

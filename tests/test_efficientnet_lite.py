@@ -67,8 +67,14 @@ def _reference_logits(state: dict[str, torch.Tensor], rgb: torch.Tensor) -> torc
         weight = state[f"{conv}.weight"]
         groups = x.shape[1] if weight.shape[1] == 1 and weight.shape[0] == x.shape[1] else 1
         x = F.conv2d(_tf_same(x, weight.shape[-1], stride), weight, stride=stride, groups=groups)
-        x = F.batch_norm(x, state[f"{bn}.running_mean"], state[f"{bn}.running_var"],
-                         state[f"{bn}.weight"], state[f"{bn}.bias"], eps=1e-3)
+        x = F.batch_norm(
+            x,
+            state[f"{bn}.running_mean"],
+            state[f"{bn}.running_var"],
+            state[f"{bn}.weight"],
+            state[f"{bn}.bias"],
+            eps=1e-3,
+        )
         return F.relu6(x) if act else x
 
     x = conv_bn(rgb * 2 - 1, "_conv_stem", "_bn0", stride=2)
@@ -129,7 +135,9 @@ def _bn_mismatch(model: EfficientNetLite, images: torch.Tensor) -> float:
         x = inputs[0]
         mean, var = x.mean(dim=(0, 2, 3)), x.var(dim=(0, 2, 3)) + 1e-3
         running = module.running_var + 1e-3
-        kls.append(float((0.5 * (torch.log(running / var) + (var + (mean - module.running_mean) ** 2) / running - 1)).mean()))
+        kls.append(
+            float((0.5 * (torch.log(running / var) + (var + (mean - module.running_mean) ** 2) / running - 1)).mean())
+        )
 
     norms = [m for m in model.modules() if isinstance(m, torch.nn.BatchNorm2d)][:5]
     handles = [m.register_forward_hook(hook) for m in norms]
@@ -144,7 +152,9 @@ def test_inputs_in_minus_one_to_one_match_the_checkpoints_statistics(classifier,
     import skimage.data
 
     scenes = [skimage.data.astronaut(), skimage.data.rocket(), skimage.data.coffee(), skimage.data.chelsea()]
-    scenes += [(read_image(f) * 255).astype(np.uint8) for f in sorted(cleargrasp_real_dir.glob("*-transparent-rgb-img.jpg"))]
+    scenes += [
+        (read_image(f) * 255).astype(np.uint8) for f in sorted(cleargrasp_real_dir.glob("*-transparent-rgb-img.jpg"))
+    ]
     photos = torch.cat([_crops(scene, 4, i) for i, scene in enumerate(scenes)])
     ours = _bn_mismatch(classifier, photos)
     imagenet = EfficientNetLite(classifier=True)
@@ -250,8 +260,11 @@ def test_transdino_takes_the_frozen_trunk_from_the_imagenet_backbone_when_its_we
     from ghost.models.registry import build_network, preset_config
 
     backbone = EfficientNetLiteBackbone.imagenet(converted)
-    config = {**preset_config("transdino", "lite", backbone.dim).__dict__, "rgb_encoder": "efficientnet-lite0",
-              "rgb_encoder_weights": str(converted)}
+    config = {
+        **preset_config("transdino", "lite", backbone.dim).__dict__,
+        "rgb_encoder": "efficientnet-lite0",
+        "rgb_encoder_weights": str(converted),
+    }
     torch.manual_seed(0)
     transdino = build_network("transdino", config).eval()
     rgb = torch.rand(1, 3, 96, 128)

@@ -78,7 +78,9 @@ def test_metric_model_with_ablations(synth_val_dir, frames, tmp_path):
     assert all(written[row] == pytest.approx(values) for row, values in summary.items())
 
     stages = json.loads((out / "stages.json").read_text())
-    assert stages["transdino"]["miou"] == 1.0 and stages["transdino"]["precision"] == stages["transdino"]["recall"] == 1.0
+    assert (
+        stages["transdino"]["miou"] == 1.0 and stages["transdino"]["precision"] == stages["transdino"]["recall"] == 1.0
+    )
     assert stages["transdino"]["miou_without_false_blobs"] == stages["transdino"]["miou_with_missed_objects"] == 1.0
     assert stages["dafnet"]["mean"] == pytest.approx(0, abs=1e-3)
     l1 = np.mean([np.abs(s.background - s.rgb)[s.mask].mean() for s in frames])  # alpha = 0: B vs I

@@ -114,8 +114,13 @@ def test_manifest_model_size_is_used(tmp_path):
 
     backbone, networks, manifest = load_stages(init_weights(tmp_path / "w", size="lite"))
     root = save_stages(
-        tmp_path / "w128", size="lite", backbone_spec=manifest["backbone"], backbone=backbone,
-        networks=networks, provenance=manifest["provenance"], model_size=(128, 160),
+        tmp_path / "w128",
+        size="lite",
+        backbone_spec=manifest["backbone"],
+        backbone=backbone,
+        networks=networks,
+        provenance=manifest["provenance"],
+        model_size=(128, 160),
     )
     layers = GhostPipeline.from_pretrained(root)(np.random.default_rng(4).random((90, 120, 3), dtype=np.float32))
     assert layers.model_size == (128, 160)
@@ -127,13 +132,22 @@ def test_manifest_mask_size_mirror_and_threshold_reach_transdino(tmp_path):
 
     backbone, networks, manifest = load_stages(init_weights(tmp_path / "w", size="lite"))
     root = save_stages(
-        tmp_path / "wm", size="lite", backbone_spec=manifest["backbone"], backbone=backbone, networks=networks,
-        provenance=manifest["provenance"], model_size=(128, 160), mask_size=(192, 224), mirror_mask=True,
+        tmp_path / "wm",
+        size="lite",
+        backbone_spec=manifest["backbone"],
+        backbone=backbone,
+        networks=networks,
+        provenance=manifest["provenance"],
+        model_size=(128, 160),
+        mask_size=(192, 224),
+        mirror_mask=True,
         mask_threshold=0.9,
     )
     pipeline = GhostPipeline.from_pretrained(root)
     seen = []
-    pipeline.networks["transdino"].register_forward_hook(lambda module, args, out: seen.append(tuple(args[0].shape[-2:])))
+    pipeline.networks["transdino"].register_forward_hook(
+        lambda module, args, out: seen.append(tuple(args[0].shape[-2:]))
+    )
     rgb = np.random.default_rng(6).random((90, 120, 3), dtype=np.float32)
     layers = pipeline(rgb)
     assert seen == [(192, 224), (192, 224)]  # its own size, the image and its mirror
@@ -146,8 +160,13 @@ def test_manifest_mask_size_mirror_and_threshold_reach_transdino(tmp_path):
 
     # A manifest with a threshold that cannot cut a probability is refused when it loads.
     bad = save_stages(
-        tmp_path / "bad", size="lite", backbone_spec=manifest["backbone"], backbone=backbone, networks=networks,
-        provenance=manifest["provenance"], mask_threshold=1.5,
+        tmp_path / "bad",
+        size="lite",
+        backbone_spec=manifest["backbone"],
+        backbone=backbone,
+        networks=networks,
+        provenance=manifest["provenance"],
+        mask_threshold=1.5,
     )
     with pytest.raises(ValueError, match="mask_threshold must lie strictly between 0 and 1"):
         GhostPipeline.from_pretrained(bad)

@@ -29,7 +29,9 @@ def prepared(synth_val_dir, weights, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("prepared")
     parser = argparse.ArgumentParser()
     add_prepare_arguments(parser)
-    args = parser.parse_args(["--data", str(synth_val_dir), "--out", str(out), "--weights", str(weights), "--limit", str(FRAMES)])
+    args = parser.parse_args(
+        ["--data", str(synth_val_dir), "--out", str(out), "--weights", str(weights), "--limit", str(FRAMES)]
+    )
     assert run_prepare_command(args) == 0
     return out
 

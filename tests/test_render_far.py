@@ -57,9 +57,30 @@ def test_the_camera_moves_back_along_its_line_of_sight(renderers, tmp_path):
 
 def test_the_command_line_renders_a_frame(shared_renderer, tmp_path):
     run = subprocess.run(
-        [sys.executable, str(SCRIPT), "--renderer", str(shared_renderer), "--distance-scale", "1.5", "2",
-         "--out", str(tmp_path), "--count", "1", "--seed", "5", "--width", "64", "--height", "48", "--spp", "2"],
-        capture_output=True, text=True, timeout=300,
+        [
+            sys.executable,
+            str(SCRIPT),
+            "--renderer",
+            str(shared_renderer),
+            "--distance-scale",
+            "1.5",
+            "2",
+            "--out",
+            str(tmp_path),
+            "--count",
+            "1",
+            "--seed",
+            "5",
+            "--width",
+            "64",
+            "--height",
+            "48",
+            "--spp",
+            "2",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert run.returncode == 0, run.stderr[-2000:]
     for folder in ("rgb-imgs", "opaque-rgb-imgs", "background-imgs", "depth-imgs-rectified", "json-files"):

@@ -54,11 +54,37 @@ def test_where_a_lookalike_is_seen_the_mask_is_empty(renderer, tmp_path):
 
 def test_the_command_line_renders_a_frame(shared_renderer, tmp_path):
     run = subprocess.run(
-        [sys.executable, str(SCRIPT), "--renderer", str(shared_renderer), "--out", str(tmp_path), "--count", "1",
-         "--seed", "5", "--width", str(WIDTH), "--height", str(HEIGHT), "--spp", "2"],
-        capture_output=True, text=True, timeout=300,
+        [
+            sys.executable,
+            str(SCRIPT),
+            "--renderer",
+            str(shared_renderer),
+            "--out",
+            str(tmp_path),
+            "--count",
+            "1",
+            "--seed",
+            "5",
+            "--width",
+            str(WIDTH),
+            "--height",
+            str(HEIGHT),
+            "--spp",
+            "2",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert run.returncode == 0, run.stderr[-2000:]
-    for folder in ("rgb-imgs", "background-imgs", "opaque-rgb-imgs", "segmentation-masks", "depth-imgs-rectified",
-                   "background-depth-imgs", "camera-normals", "json-files"):
+    for folder in (
+        "rgb-imgs",
+        "background-imgs",
+        "opaque-rgb-imgs",
+        "segmentation-masks",
+        "depth-imgs-rectified",
+        "background-depth-imgs",
+        "camera-normals",
+        "json-files",
+    ):
         assert len(list((tmp_path / folder).iterdir())) == 1, folder

@@ -159,8 +159,16 @@ def test_mono_fine_tuning_takes_the_architecture_of_the_weights_it_starts_from(f
     from ghost.train.cli import _make_task
 
     shipped, _ = load_mono(DEFAULT_WEIGHTS_DIR)
-    args = argparse.Namespace(stage="mono", config=None, resolution=SIZE, val_limit=None, object_weight=1.0,
-                              max_aspect=None, camera=False, init=DEFAULT_WEIGHTS_DIR)
+    args = argparse.Namespace(
+        stage="mono",
+        config=None,
+        resolution=SIZE,
+        val_limit=None,
+        object_weight=1.0,
+        max_aspect=None,
+        camera=False,
+        init=DEFAULT_WEIGHTS_DIR,
+    )
     task = _make_task(args, frames, frames)
     assert task.model.config.encoder == shipped.config.encoder == "efficientnet-lite0"
     for name, tensor in shipped.state_dict().items():
@@ -173,10 +181,25 @@ def _fine_tune_shipped_transdino_args(size, config=None):
 
     from ghost.checkpoint import DEFAULT_WEIGHTS_DIR
 
-    return argparse.Namespace(stage="transdino", backbone=DEFAULT_WEIGHTS_DIR, init=DEFAULT_WEIGHTS_DIR,
-                              transdecomp_run=None, dafnet_run=None, inputs="gt", val_limit=None, size="lite",
-                              config=config, min_crop=0.5, bce_weight=1.0, resolution=size,
-                              background_negatives=0.0, blur_sigma=0.0, denoise=0.0, camera=False, max_aspect=None)
+    return argparse.Namespace(
+        stage="transdino",
+        backbone=DEFAULT_WEIGHTS_DIR,
+        init=DEFAULT_WEIGHTS_DIR,
+        transdecomp_run=None,
+        dafnet_run=None,
+        inputs="gt",
+        val_limit=None,
+        size="lite",
+        config=config,
+        min_crop=0.5,
+        bce_weight=1.0,
+        resolution=size,
+        background_negatives=0.0,
+        blur_sigma=0.0,
+        denoise=0.0,
+        camera=False,
+        max_aspect=None,
+    )
 
 
 def test_transdino_fine_tunes_from_the_shipped_weights_directory():
@@ -194,7 +217,10 @@ def test_transdino_fine_tunes_from_the_shipped_weights_directory():
     backbone, networks, _ = load_stages(DEFAULT_WEIGHTS_DIR)
 
     assert task.frozen_backbone and list(task.trainable) == ["transdino"]
-    as_json = lambda config: json.loads(json.dumps(dataclasses.asdict(config)))  # tuples and lists alike
+
+    def as_json(config):  # tuples and lists alike
+        return json.loads(json.dumps(dataclasses.asdict(config)))
+
     assert as_json(task.net.config) == as_json(networks["transdino"].config)
     shipped = networks["transdino"].state_dict()
     for key, value in task.net.state_dict().items():
@@ -247,19 +273,27 @@ def test_background_negatives_show_some_frames_as_their_empty_background(frames)
     torch.testing.assert_close(shown["rgb"][empty], plain["background"][empty], rtol=0, atol=0)
     torch.testing.assert_close(shown["rgb"][~empty], plain["rgb"][~empty], rtol=0, atol=0)
     torch.testing.assert_close(shown["mask"][~empty], plain["mask"][~empty], rtol=0, atol=0)
-    assert not torch.equal(plain["background"][empty], plain["rgb"][empty])  # the glass is gone, not the frame shown twice
+    assert not torch.equal(
+        plain["background"][empty], plain["rgb"][empty]
+    )  # the glass is gone, not the frame shown twice
 
 
 def test_blur_sigma_blurs_the_image_and_not_the_mask(frames):
     """`--blur-sigma 2`: each frame TransDINO sees is blurred by its own sigma; the mask stays sharp."""
     from ghost.train.stages import TransDINOTask
 
-    plain = TransDINOTask(frames, frames, SIZE, upstream={}, min_crop=0.8).batch(torch.arange(4), torch.Generator().manual_seed(5))
+    plain = TransDINOTask(frames, frames, SIZE, upstream={}, min_crop=0.8).batch(
+        torch.arange(4), torch.Generator().manual_seed(5)
+    )
     blurred = TransDINOTask(frames, frames, SIZE, upstream={}, min_crop=0.8, blur_sigma=2.0).batch(
-        torch.arange(4), torch.Generator().manual_seed(5))
+        torch.arange(4), torch.Generator().manual_seed(5)
+    )
     assert torch.equal(blurred["mask"], plain["mask"])
     assert not torch.equal(blurred["rgb"], plain["rgb"])
-    edges = lambda rgb: (rgb[..., 1:] - rgb[..., :-1]).abs().mean()
+
+    def edges(rgb):
+        return (rgb[..., 1:] - rgb[..., :-1]).abs().mean()
+
     assert edges(blurred["rgb"]) < edges(plain["rgb"])
 
 
@@ -281,8 +315,14 @@ def test_assembling_the_shipped_weights_directory_reproduces_it(tmp_path):
 
     shipped = json.loads((DEFAULT_WEIGHTS_DIR / "manifest.json").read_text())
     stages = dict.fromkeys(("transdino", "transdecomp", "dafnet", "geosemtransnet"), DEFAULT_WEIGHTS_DIR)
-    assemble(stages, tmp_path, fp16=True, mask_size=tuple(shipped["mask_size"]), mirror_mask=shipped["mirror_mask"],
-             mask_threshold=shipped["mask_threshold"])
+    assemble(
+        stages,
+        tmp_path,
+        fp16=True,
+        mask_size=tuple(shipped["mask_size"]),
+        mirror_mask=shipped["mirror_mask"],
+        mask_threshold=shipped["mask_threshold"],
+    )
     assert json.loads((tmp_path / "manifest.json").read_text()) == shipped
 
 
@@ -320,11 +360,26 @@ def _stage_on_imagenet_backbone_args(stage, backbone_file, size):
 
     from ghost.checkpoint import DEFAULT_WEIGHTS_DIR
 
-    return argparse.Namespace(stage=stage, backbone=backbone_file, init=DEFAULT_WEIGHTS_DIR,
-                              transdecomp_run=DEFAULT_WEIGHTS_DIR, dafnet_run=None, inputs="gt", val_limit=None,
-                              size="lite", config=None, min_crop=0.75, bce_weight=1.0, resolution=size,
-                              background_negatives=0.0, blur_sigma=0.0, denoise=0.0, camera=False, max_aspect=None,
-                              opaque_weight=30.0)
+    return argparse.Namespace(
+        stage=stage,
+        backbone=backbone_file,
+        init=DEFAULT_WEIGHTS_DIR,
+        transdecomp_run=DEFAULT_WEIGHTS_DIR,
+        dafnet_run=None,
+        inputs="gt",
+        val_limit=None,
+        size="lite",
+        config=None,
+        min_crop=0.75,
+        bce_weight=1.0,
+        resolution=size,
+        background_negatives=0.0,
+        blur_sigma=0.0,
+        denoise=0.0,
+        camera=False,
+        max_aspect=None,
+        opaque_weight=30.0,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -368,8 +423,9 @@ def test_stages_fine_tune_onto_the_imagenet_backbone_with_fresh_readers_of_it(fr
         assert all(p.grad is None and not p.requires_grad for p in backbone.parameters())
 
 
-def test_a_pipeline_assembles_on_the_imagenet_backbone_and_refuses_mixed_backbones(frames, random_efficientnet_file,
-                                                                                   tmp_path):
+def test_a_pipeline_assembles_on_the_imagenet_backbone_and_refuses_mixed_backbones(
+    frames, random_efficientnet_file, tmp_path
+):
     """TransDINO, DAF-Net and GeoSemTransNet runs on the EfficientNet backbone assemble into a weights
     directory that stores the backbone and runs; a DAF-Net of the lite backbone beside them is refused."""
     import numpy as np
@@ -383,7 +439,8 @@ def test_a_pipeline_assembles_on_the_imagenet_backbone_and_refuses_mixed_backbon
         runs[stage] = tmp_path / stage
         runs[stage].mkdir()
         make_task(_stage_on_imagenet_backbone_args(stage, random_efficientnet_file, (64, 64)), frames, frames).export(
-            runs[stage], {"trained": True, "steps": 0, "resolution": [192, 256]})
+            runs[stage], {"trained": True, "steps": 0, "resolution": [192, 256]}
+        )
     runs["transdecomp"] = DEFAULT_WEIGHTS_DIR
     out = assemble(runs, tmp_path / "weights", fp16=True)
     assert read_manifest(out)["backbone"] == {"kind": "efficientnet-lite", "variant": "efficientnet-lite0"}

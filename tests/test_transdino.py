@@ -59,9 +59,7 @@ def test_rgb_stages_have_strides_4_8_16_32(lite: TransDINO) -> None:
     with torch.inference_mode():
         features = lite.encode_rgb(torch.rand(1, 3, 128, 96))
     widths = lite.config.resnet_hidden_sizes
-    assert [f.shape[1:] for f in features] == [
-        (widths[i], 128 // s, 96 // s) for i, s in enumerate((4, 8, 16, 32))
-    ]
+    assert [f.shape[1:] for f in features] == [(widths[i], 128 // s, 96 // s) for i, s in enumerate((4, 8, 16, 32))]
 
 
 def test_lambda_is_a_parameter_initialised_to_zero(lite: TransDINO) -> None:
@@ -135,9 +133,7 @@ def test_channel_attention_uses_average_and_max_pooling() -> None:
 def test_decoder_uses_all_four_skips(lite: TransDINO) -> None:
     c_u = lite.config.resnet_hidden_sizes[-1]
     widths = lite.config.resnet_hidden_sizes
-    skips = tuple(
-        torch.randn(1, widths[i], 64 // s, 64 // s, requires_grad=True) for i, s in enumerate((4, 8, 16, 32))
-    )
+    skips = tuple(torch.randn(1, widths[i], 64 // s, 64 // s, requires_grad=True) for i, s in enumerate((4, 8, 16, 32)))
     bottleneck = torch.randn(1, 2 * c_u, 2, 2)
     lite.decoder(bottleneck, skips).square().sum().backward()
     for i, skip in enumerate(skips, start=1):
@@ -279,8 +275,9 @@ def test_efficientnet_weights_load_from_a_converted_file(tmp_path) -> None:
     source = EfficientNetLite("efficientnet-lite0", classifier=True)
     path = tmp_path / "lite0.safetensors"
     save_file(source.state_dict(), str(path), metadata={"variant": "efficientnet-lite0"})
-    config = dataclasses.replace(TransDINOConfig.preset("lite", LITE_DIM), rgb_encoder="efficientnet-lite0",
-                                 rgb_encoder_weights=str(path))
+    config = dataclasses.replace(
+        TransDINOConfig.preset("lite", LITE_DIM), rgb_encoder="efficientnet-lite0", rgb_encoder_weights=str(path)
+    )
     loaded = TransDINO(config).efficientnet
     torch.testing.assert_close(loaded._blocks[9]._depthwise_conv.weight, source._blocks[9]._depthwise_conv.weight)
     wrong = dataclasses.replace(config, rgb_encoder="efficientnet-lite1")

@@ -115,7 +115,9 @@ def load_state(module: Any, state: dict[str, Any], *, model: str, path: Path, ig
     check_state_dict(missing, unexpected, model=model, path=path, ignore=ignore)
 
 
-def check_state_dict(missing: list[str], unexpected: list[str], *, model: str, path: Path, ignore: tuple[str, ...] = ()) -> None:
+def check_state_dict(
+    missing: list[str], unexpected: list[str], *, model: str, path: Path, ignore: tuple[str, ...] = ()
+) -> None:
     """Refuse a checkpoint that leaves parameters at their random initialisation (no silent fallback)."""
     missing = [k for k in missing if not any(part in k for part in ignore)]
     if missing or unexpected:
@@ -194,7 +196,9 @@ def resize_image(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     if rgb.shape[:2] == (h, w):
         return np.ascontiguousarray(rgb, dtype=np.float32)
     shrink = h * w < rgb.shape[0] * rgb.shape[1]
-    out = cv2.resize(np.asarray(rgb, dtype=np.float32), (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_CUBIC)
+    out = cv2.resize(
+        np.asarray(rgb, dtype=np.float32), (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_CUBIC
+    )
     return np.clip(out, 0.0, 1.0)
 
 
@@ -297,7 +301,9 @@ def depth_model_options(args: Any) -> dict[str, Any]:
 
 def add_depth_model_arguments(parser: Any, *, default: str = "mono-lite") -> None:
     """The depth-model flags shared by ``ghost eval``, ``ghost prepare predict`` and ``ghost-viz``."""
-    parser.add_argument("--depth", default=default, help=f"depth model spec, e.g. mono-lite, moge2, file:DIR (default {default})")
+    parser.add_argument(
+        "--depth", default=default, help=f"depth model spec, e.g. mono-lite, moge2, file:DIR (default {default})"
+    )
     parser.add_argument("--depth-weights", type=Path, help="local weights file or folder for the depth model")
     parser.add_argument("--depth-variant", help="model variant where the model has several (see docs/DOWNSTREAM.md)")
     parser.add_argument("--depth-option", action="append", metavar="KEY=VALUE",

@@ -47,7 +47,10 @@ from ghost.downstream.common import (
     to_chw,
 )
 
-INSTALL = "pip install --no-deps depth-anything-3 addict omegaconf einops  (the full `pip install depth-anything-3` pins numpy<2)"
+INSTALL = (
+    "pip install --no-deps depth-anything-3 addict omegaconf einops  "
+    "(the full `pip install depth-anything-3` pins numpy<2)"
+)
 WEIGHTS_SOURCE = (
     "the Hugging Face repos depth-anything/DA3-SMALL, DA3-BASE, DA3-LARGE, DA3-GIANT, DA3METRIC-LARGE, "
     "DA3MONO-LARGE or DA3NESTED-GIANT-LARGE (the folder with config.json and model.safetensors)"
@@ -90,7 +93,9 @@ def processed_size(size: tuple[int, int], process_res: int = 504) -> tuple[int, 
     return max(PATCH, nearest_multiple(h1)), max(PATCH, nearest_multiple(w1))
 
 
-def preprocess(rgb: np.ndarray, K: np.ndarray | None = None, *, process_res: int = 504) -> tuple[dict[str, Any], Letterbox]:
+def preprocess(
+    rgb: np.ndarray, K: np.ndarray | None = None, *, process_res: int = 504
+) -> tuple[dict[str, Any], Letterbox]:
     """Our image -> {"image": (3, h, w) ImageNet-normalised, "K": K at (h, w) or None} and the Letterbox."""
     rgb = check_rgb(rgb)
     size = processed_size(rgb.shape[:2], process_res)
@@ -122,7 +127,9 @@ def postprocess(
     if kind == "metric":
         focal = focal_from_K(K_canvas)
         if focal is None:
-            warnings.warn("da3metric-large needs the image's K for metres; returning its depth as relative", stacklevel=2)
+            warnings.warn(
+                "da3metric-large needs the image's K for metres; returning its depth as relative", stacklevel=2
+            )
         else:
             depth = depth * np.float32(focal / METRIC_SCALE)
             metric = True
@@ -154,7 +161,9 @@ def load_network(path: Path, variant: str | None) -> tuple[Any, str]:
     if variant is None and (folder / "config.json").is_file():
         variant = read_json(folder / "config.json").get("model_name")
     if variant is None:
-        raise ValueError(f"cannot tell which Depth Anything 3 model {path} is: no config.json with model_name; pass variant=NAME")
+        raise ValueError(
+            f"cannot tell which Depth Anything 3 model {path} is: no config.json with model_name; pass variant=NAME"
+        )
     variant_kind(variant)
     weights = path / "model.safetensors" if path.is_dir() else path
     if not weights.is_file():
@@ -188,7 +197,9 @@ class DA3Depth:
         process_res: int = 504,
         device: str | None = "auto",
     ) -> None:
-        path = find_weights(weights, model="Depth Anything 3", names=("config.json/", "model.safetensors"), get=WEIGHTS_SOURCE)
+        path = find_weights(
+            weights, model="Depth Anything 3", names=("config.json/", "model.safetensors"), get=WEIGHTS_SOURCE
+        )
         self.device = select_device(device)
         network, self.variant = load_network(path, variant)
         self.network = network.to(self.device)

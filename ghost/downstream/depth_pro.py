@@ -104,7 +104,10 @@ class DepthProDepth:
         f_px = None if inputs["f_px"] is None else torch.tensor(inputs["f_px"], device=self.device, dtype=torch.float32)
         with torch.inference_mode():
             out = self.model.infer(x, f_px=f_px)
-        return {"depth": out["depth"].float().cpu().numpy(), "focallength_px": out["focallength_px"].float().cpu().numpy()}
+        return {
+            "depth": out["depth"].float().cpu().numpy(),
+            "focallength_px": out["focallength_px"].float().cpu().numpy(),
+        }
 
     def predict(self, rgb: np.ndarray, *, K: np.ndarray | None = None, key: str | None = None) -> DepthPrediction:
         inputs, letterbox = preprocess(rgb, K, use_K=self.use_K)

@@ -42,7 +42,8 @@ from ghost.downstream.common import (
 )
 
 INSTALL = (
-    "git clone https://github.com/YvanYin/Metric3D && pip install mmengine timm, then pass --depth-option repo=PATH_TO_CLONE"
+    "git clone https://github.com/YvanYin/Metric3D && pip install mmengine timm, "
+    "then pass --depth-option repo=PATH_TO_CLONE"
 )
 WEIGHTS_SOURCE = "the Hugging Face repo JUGGHM/Metric3D (e.g. metric_depth_vit_small_800k.pth)"
 MEAN = np.array([123.675, 116.28, 103.53], dtype=np.float32)
@@ -72,7 +73,9 @@ def input_size(variant: str) -> tuple[int, int]:
     return INPUT_SIZE["vit" if variant.startswith("vit") else "convnext"]
 
 
-def preprocess(rgb: np.ndarray, K: np.ndarray | None = None, *, variant: str = "vit_small") -> tuple[dict[str, Any], Letterbox]:
+def preprocess(
+    rgb: np.ndarray, K: np.ndarray | None = None, *, variant: str = "vit_small"
+) -> tuple[dict[str, Any], Letterbox]:
     """Our image -> {"image": (3, 616, 1064) normalised, "fx": fx of the resized image or None}."""
     import cv2
 
@@ -170,9 +173,9 @@ class Metric3DDepth:
                 f"Metric3D {self.variant} runs only on CUDA (its RAFT decoder allocates on 'cuda'); "
                 "run it on a GPU machine and read its maps back with --depth file:DIR (docs/DOWNSTREAM.md, Round trip)"
             )
-        self.model = load_model(Path(repo).expanduser(), self.variant, self.path, trust_checkpoint=bool(trust_checkpoint)).to(
-            self.device
-        )
+        self.model = load_model(
+            Path(repo).expanduser(), self.variant, self.path, trust_checkpoint=bool(trust_checkpoint)
+        ).to(self.device)
 
     def run(self, inputs: dict[str, Any]) -> dict[str, np.ndarray]:
         import torch

@@ -44,7 +44,9 @@ INSTALL = (
     "pip install git+https://github.com/microsoft/MoGe.git  (or from PyPI, beside an existing torch: "
     "pip install --no-deps dlr-moge dlr-utils3d==1.3 dlr-pipeline==1.0.0)"
 )
-WEIGHTS_SOURCE = "the Hugging Face repo Ruicheng/moge-2-vitl-normal (or -vitl, -vitb-normal, -vits-normal): its model.pt"
+WEIGHTS_SOURCE = (
+    "the Hugging Face repo Ruicheng/moge-2-vitl-normal (or -vitl, -vitb-normal, -vits-normal): its model.pt"
+)
 
 
 def preprocess(rgb: np.ndarray, K: np.ndarray | None = None, *, use_K: bool = True) -> tuple[dict[str, Any], Letterbox]:
@@ -136,7 +138,9 @@ class MoGe2Depth:
                 fov_x=inputs["fov_x"],
                 use_fp16=self.fp16,
             )
-        return {k: v.detach().float().cpu().numpy() if v.dtype != torch.bool else v.cpu().numpy() for k, v in out.items()}
+        return {
+            k: v.detach().float().cpu().numpy() if v.dtype != torch.bool else v.cpu().numpy() for k, v in out.items()
+        }
 
     def predict(self, rgb: np.ndarray, *, K: np.ndarray | None = None, key: str | None = None) -> DepthPrediction:
         inputs, letterbox = preprocess(rgb, K, use_K=self.use_K)

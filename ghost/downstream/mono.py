@@ -89,7 +89,9 @@ class ResidualBlock(nn.Module):
 
 
 def _down(c_in: int, c_out: int) -> nn.Sequential:
-    return nn.Sequential(nn.Conv2d(c_in, c_out, 3, stride=2, padding=1, bias=False), nn.BatchNorm2d(c_out), nn.ReLU(inplace=True))
+    return nn.Sequential(
+        nn.Conv2d(c_in, c_out, 3, stride=2, padding=1, bias=False), nn.BatchNorm2d(c_out), nn.ReLU(inplace=True)
+    )
 
 
 class UpBlock(nn.Module):
@@ -131,8 +133,12 @@ class MonoLite(nn.Module):
             self.encoder = nn.ModuleList(levels)
         else:
             widths = efficientnet_lite_pyramid_channels(config.encoder, self.ENCODER_STRIDES)
-            self.efficientnet = efficientnet_lite_encoder(config.encoder, config.encoder_weights, config.encoder_frozen_stride)
-        self.context = nn.Sequential(nn.Linear(widths[-1], widths[-1]), nn.ReLU(inplace=True), nn.Linear(widths[-1], widths[-1]))
+            self.efficientnet = efficientnet_lite_encoder(
+                config.encoder, config.encoder_weights, config.encoder_frozen_stride
+            )
+        self.context = nn.Sequential(
+            nn.Linear(widths[-1], widths[-1]), nn.ReLU(inplace=True), nn.Linear(widths[-1], widths[-1])
+        )
         ups, c = [], widths[-1]
         skips = list(widths[:-1][::-1]) + [0]  # the last up-step returns to full resolution without a skip
         for skip, out in zip(skips, config.decoder_widths):
@@ -174,7 +180,9 @@ def focal_scale(K: torch.Tensor | np.ndarray | None, width: int, canonical_fx: f
     return K[..., 0, 0] / width / canonical_fx
 
 
-def save_mono(root: str | Path, model: MonoLite, provenance: dict, *, dtype: torch.dtype | None = torch.float16) -> Path:
+def save_mono(
+    root: str | Path, model: MonoLite, provenance: dict, *, dtype: torch.dtype | None = torch.float16
+) -> Path:
     from ghost.checkpoint import save_module
 
     root = Path(root)
@@ -241,6 +249,8 @@ class MonoLiteDepth:
         if pad:
             x = F.pad(x, (0, 0, 0, pad), mode="replicate")
         log_depth = self.model(x)[:, :, :mh]
-        depth = log_depth.exp() * focal_scale(None if K is None else np.asarray(K, dtype=np.float64), w, cfg.canonical_fx)
+        depth = log_depth.exp() * focal_scale(
+            None if K is None else np.asarray(K, dtype=np.float64), w, cfg.canonical_fx
+        )
         depth = F.interpolate(depth, size=(h, w), mode="bilinear", align_corners=False)[0, 0]
         return DepthPrediction(depth=depth.numpy().astype(np.float32), K=None, confidence=None, metric=self.metric)

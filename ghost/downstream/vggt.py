@@ -64,7 +64,9 @@ def processed_layout(size: tuple[int, int], mode: Mode = "crop") -> Letterbox:
     return Letterbox(input_size=(h, w), resized=(rh, rw), canvas=(TARGET, TARGET), offset=(top, left))
 
 
-def preprocess(rgb: np.ndarray, K: np.ndarray | None = None, *, mode: Mode = "crop") -> tuple[dict[str, Any], Letterbox]:
+def preprocess(
+    rgb: np.ndarray, K: np.ndarray | None = None, *, mode: Mode = "crop"
+) -> tuple[dict[str, Any], Letterbox]:
     """Our image -> {"images": (1, 3, h, w) in [0, 1]} and the Letterbox; VGGT takes no K."""
     rgb = check_rgb(rgb)
     letterbox = processed_layout(rgb.shape[:2], mode)

@@ -32,10 +32,13 @@ def build_network(name: str, config: Any) -> nn.Module:
     return network_class(config)
 
 
-def preset_config(name: str, size: Literal["lite", "full"], dino_dim: int,
-                  layer_dims: tuple[int, ...] | None = None) -> Any:
+def preset_config(
+    name: str, size: Literal["lite", "full"], dino_dim: int, layer_dims: tuple[int, ...] | None = None
+) -> Any:
     """Stage ``name``'s preset for a backbone of ``dino_dim`` (its ``patch``) and ``layer_dims``."""
-    return dataclasses.replace(NETWORK_CLASSES[name][0].preset(size, dino_dim), **backbone_fields(name, dino_dim, layer_dims))
+    return dataclasses.replace(
+        NETWORK_CLASSES[name][0].preset(size, dino_dim), **backbone_fields(name, dino_dim, layer_dims)
+    )
 
 
 def backbone_fields(name: str, dino_dim: int, layer_dims: tuple[int, ...] | None = None) -> dict[str, Any]:
@@ -48,4 +51,9 @@ def backbone_fields(name: str, dino_dim: int, layer_dims: tuple[int, ...] | None
 
 
 # The submodules of each stage that read the backbone's features directly.
-DINO_READERS = {"transdino": ("semantic_encoder",), "dafnet": ("dino_proj",), "geosemtransnet": ("psi",), "transdecomp": ()}
+DINO_READERS = {
+    "transdino": ("semantic_encoder",),
+    "dafnet": ("dino_proj",),
+    "geosemtransnet": ("psi",),
+    "transdecomp": (),
+}

@@ -133,7 +133,8 @@ class TransDINOConfig:
             return tuple(self.resnet_hidden_sizes)
         if self.rgb_encoder not in EFFICIENTNET_LITE_SCALES:
             raise ValueError(
-                f"Unknown TransDINO rgb_encoder {self.rgb_encoder!r}; expected 'resnet' or one of {list(EFFICIENTNET_LITE_SCALES)}"
+                f"Unknown TransDINO rgb_encoder {self.rgb_encoder!r}; "
+                f"expected 'resnet' or one of {list(EFFICIENTNET_LITE_SCALES)}"
             )
         return efficientnet_lite_pyramid_channels(self.rgb_encoder)
 
@@ -344,7 +345,9 @@ class ImageGuidedRefinement(nn.Module):
 
     def __init__(self, channels: int, image_channels: int) -> None:
         super().__init__()
-        self.image_encoder = nn.Sequential(_conv_bn_relu(3, image_channels), _conv_bn_relu(image_channels, image_channels))
+        self.image_encoder = nn.Sequential(
+            _conv_bn_relu(3, image_channels), _conv_bn_relu(image_channels, image_channels)
+        )
         last_norm = nn.BatchNorm2d(channels)
         nn.init.zeros_(last_norm.weight)
         self.residual = nn.Sequential(
@@ -385,11 +388,12 @@ class TransDINO(nn.Module):
             c_u, config.attn_heads, pos_encoding=config.cross_attn_pos_encoding, reduction=config.channel_reduction
         )
         self.fusion = FusionBlock(2 * c_u, depthwise=config.fusion_depthwise, reduction=config.channel_reduction)
-        self.decoder = TransDINODecoder(
-            2 * c_u, rgb_channels, tuple(config.decoder_channels), config.decoder_convs
+        self.decoder = TransDINODecoder(2 * c_u, rgb_channels, tuple(config.decoder_channels), config.decoder_convs)
+        self.refine = (
+            ImageGuidedRefinement(config.decoder_channels[-1], config.image_skip_channels)
+            if config.image_skip_channels
+            else None
         )
-        self.refine = (ImageGuidedRefinement(config.decoder_channels[-1], config.image_skip_channels)
-                       if config.image_skip_channels else None)
         self.head = nn.Conv2d(config.decoder_channels[-1], 1, 1)
         self.trunk_shared = False  # see share_trunk_with
 
@@ -398,7 +402,8 @@ class TransDINO(nn.Module):
         the RGB stream's frozen layers are the backbone's own (an EfficientNet-Lite backbone of the
         same ImageNet weights): the same maps, computed once per image. Returns whether it does."""
         self.trunk_shared = self.config.rgb_encoder != "resnet" and bool(
-            getattr(backbone, "shares_trunk_with", lambda _: False)(self.efficientnet))
+            getattr(backbone, "shares_trunk_with", lambda _: False)(self.efficientnet)
+        )
         return self.trunk_shared
 
     def encode_rgb(self, rgb: torch.Tensor, dino: DinoFeatures | None = None) -> tuple[torch.Tensor, ...]:

@@ -44,13 +44,19 @@ def add_train_arguments(subparsers: argparse._SubParsersAction) -> None:
     stages = train.add_subparsers(dest="stage", required=True)
     for stage in STAGES:
         p = stages.add_parser(stage, help=f"train {stage}")
-        p.add_argument("--data", type=Path, action="append", required=True,
-                       help="training split (repeatable: e.g. synth-v1/train and synth-v1/train-env)")
+        p.add_argument(
+            "--data",
+            type=Path,
+            action="append",
+            required=True,
+            help="training split (repeatable: e.g. synth-v1/train and synth-v1/train-env)",
+        )
         p.add_argument("--val", type=Path, help="validation split (default: DATA/../val)")
         p.add_argument("--out", type=Path, required=True)
         p.add_argument("--size", choices=("lite", "full"), default="lite")
-        p.add_argument("--resolution", type=_size, default=(256, 256), metavar="WxH",
-                       help="training input size (paper: 256x256)")
+        p.add_argument(
+            "--resolution", type=_size, default=(256, 256), metavar="WxH", help="training input size (paper: 256x256)"
+        )
         p.add_argument("--epochs", type=int, default=10)
         p.add_argument("--batch-size", type=int, default=8)
         p.add_argument("--lr", type=float, default=1e-3)
@@ -66,65 +72,139 @@ def add_train_arguments(subparsers: argparse._SubParsersAction) -> None:
         p.add_argument("--rerun", type=Path, help="also log the validation curves to this .rrd recording")
         if stage == "mono":
             p.add_argument("--init", type=Path, help="start from this mono-lite weights directory (fine-tuning)")
-            p.add_argument("--object-weight", type=float, default=1.0,
-                           help="loss weight of the painted objects' pixels relative to the rest")
+            p.add_argument(
+                "--object-weight",
+                type=float,
+                default=1.0,
+                help="loss weight of the painted objects' pixels relative to the rest",
+            )
         if stage != "mono":
-            p.add_argument("--backbone", type=Path,
-                           help="a trained transdino run folder or weights directory: its frozen backbone (and, for --inputs predicted, "
-                                "its masks); or a `ghost convert`-ed EfficientNet-Lite file: ImageNet's, frozen, in DINOv3's role")
-            p.add_argument("--inputs", choices=("gt", "predicted"), default="gt",
-                           help="train on ground-truth inputs (default) or on the predictions of --weights' earlier stages")
+            p.add_argument(
+                "--backbone",
+                type=Path,
+                help="a trained transdino run folder or weights directory: its frozen backbone (and, for --inputs "
+                "predicted, "
+                "its masks); or a `ghost convert`-ed EfficientNet-Lite file: ImageNet's, frozen, in DINOv3's role",
+            )
+            p.add_argument(
+                "--inputs",
+                choices=("gt", "predicted"),
+                default="gt",
+                help="train on ground-truth inputs (default) or on the predictions of --weights' earlier stages",
+            )
             p.add_argument("--transdecomp-run", type=Path, help="a trained transdecomp run folder (alpha and F inputs)")
-            p.add_argument("--dafnet-run", type=Path, help="a trained dafnet run folder (normals, for --inputs predicted)")
-            p.add_argument("--init", type=Path, help="start from this run folder's or weights directory's weights (fine-tuning)")
-            p.add_argument("--min-crop", type=float, default=0.75,
-                           help="smallest random crop side, as a fraction of the frame (1 = no cropping)")
-        p.add_argument("--config", type=_config_item, action="append", metavar="FIELD=JSON",
-                       help="override one field of the stage's preset config, e.g. resnet_depths=[2,2,2,2] (repeatable)")
-        p.add_argument("--max-aspect", type=float, metavar="W/H",
-                       help="draw each crop's aspect between the resolution's and this one (1.78: 16:9 photos "
-                            "squeezed to the model size, as the pipeline does) (default: the resolution's)")
-        p.add_argument("--camera", action="store_true",
-                       help="pass every training image through a camera model (blur, sensor noise, JPEG) applied "
-                            "to every pixel alike (ghost.train.augment.CameraModel)")
+            p.add_argument(
+                "--dafnet-run", type=Path, help="a trained dafnet run folder (normals, for --inputs predicted)"
+            )
+            p.add_argument(
+                "--init", type=Path, help="start from this run folder's or weights directory's weights (fine-tuning)"
+            )
+            p.add_argument(
+                "--min-crop",
+                type=float,
+                default=0.75,
+                help="smallest random crop side, as a fraction of the frame (1 = no cropping)",
+            )
+        p.add_argument(
+            "--config",
+            type=_config_item,
+            action="append",
+            metavar="FIELD=JSON",
+            help="override one field of the stage's preset config, e.g. resnet_depths=[2,2,2,2] (repeatable)",
+        )
+        p.add_argument(
+            "--max-aspect",
+            type=float,
+            metavar="W/H",
+            help="draw each crop's aspect between the resolution's and this one (1.78: 16:9 photos "
+            "squeezed to the model size, as the pipeline does) (default: the resolution's)",
+        )
+        p.add_argument(
+            "--camera",
+            action="store_true",
+            help="pass every training image through a camera model (blur, sensor noise, JPEG) applied "
+            "to every pixel alike (ghost.train.augment.CameraModel)",
+        )
         if stage != "mono":
-            p.add_argument("--denoise", type=float, default=0.0, metavar="H",
-                           help="denoise the training frames once by non-local means of this strength in 8-bit levels "
-                                "(0 = off), taking out the renders' Monte Carlo grain")
+            p.add_argument(
+                "--denoise",
+                type=float,
+                default=0.0,
+                metavar="H",
+                help="denoise the training frames once by non-local means of this strength in 8-bit levels "
+                "(0 = off), taking out the renders' Monte Carlo grain",
+            )
         if stage == "transdino":
-            p.add_argument("--bce-weight", type=float, default=0.0,
-                           help="weight of an extra binary cross-entropy term (0 = the paper's Dice + IoU)")
-            p.add_argument("--background-negatives", type=float, default=0.0, metavar="FRACTION",
-                           help="show this fraction of the frames as their glass-free background with an empty mask "
-                                "(0 = the paper's recipe)")
-            p.add_argument("--blur-sigma", type=float, default=0.0, metavar="PIXELS",
-                           help="blur each training frame by a Gaussian of sigma drawn from [0, PIXELS], so that the "
-                                "renders' Monte Carlo noise is no cue for glass (0 = no blur)")
+            p.add_argument(
+                "--bce-weight",
+                type=float,
+                default=0.0,
+                help="weight of an extra binary cross-entropy term (0 = the paper's Dice + IoU)",
+            )
+            p.add_argument(
+                "--background-negatives",
+                type=float,
+                default=0.0,
+                metavar="FRACTION",
+                help="show this fraction of the frames as their glass-free background with an empty mask "
+                "(0 = the paper's recipe)",
+            )
+            p.add_argument(
+                "--blur-sigma",
+                type=float,
+                default=0.0,
+                metavar="PIXELS",
+                help="blur each training frame by a Gaussian of sigma drawn from [0, PIXELS], so that the "
+                "renders' Monte Carlo noise is no cue for glass (0 = no blur)",
+            )
         if stage == "geosemtransnet":
-            p.add_argument("--opaque-weight", type=float, default=0.0,
-                           help="weight of the extra L1 term towards opaque-rgb-imgs (0 = the paper's objective; "
-                                "the embedded GHOST-lite uses 30, see its model card)")
+            p.add_argument(
+                "--opaque-weight",
+                type=float,
+                default=0.0,
+                help="weight of the extra L1 term towards opaque-rgb-imgs (0 = the paper's objective; "
+                "the embedded GHOST-lite uses 30, see its model card)",
+            )
         p.set_defaults(handler=cmd_train)
-    exp = stages.add_parser("export", help="write a run's stage weights from its latest checkpoint (e.g. an interrupted run)")
+    exp = stages.add_parser(
+        "export", help="write a run's stage weights from its latest checkpoint (e.g. an interrupted run)"
+    )
     exp.add_argument("stage", choices=STAGES)
     exp.add_argument("--run", type=Path, required=True, help="the run folder (holding checkpoint/)")
-    exp.add_argument("--resolution", type=_size, default=(96, 128), metavar="WxH",
-                     help="for checkpoints without saved configs: the run's training resolution (mono-lite's input width; default 128x96)")
+    exp.add_argument(
+        "--resolution",
+        type=_size,
+        default=(96, 128),
+        metavar="WxH",
+        help="for checkpoints without saved configs: the run's training resolution "
+        "(mono-lite's input width; default 128x96)",
+    )
     exp.set_defaults(handler=cmd_export)
     asm = stages.add_parser("assemble", help="build a GHOST weights directory from per-stage run folders")
     for stage in STAGES[:4]:
         asm.add_argument(f"--{stage}", type=Path, required=True, help=f"the {stage} run folder")
     asm.add_argument("--out", type=Path, required=True)
     asm.add_argument("--fp16", action="store_true", help="store the weights as float16")
-    asm.add_argument("--mask-size", type=_size, metavar="WxH",
-                     help="the size TransDINO runs at in the pipeline (default: its run's training resolution)")
-    asm.add_argument("--mirror-mask", action="store_true",
-                     help="record in the manifest that the pipeline averages TransDINO with its run on the mirrored image")
-    asm.add_argument("--mask-threshold", type=float, help="TransDINO's probability above which a pixel is glass (default 0.5)")
+    asm.add_argument(
+        "--mask-size",
+        type=_size,
+        metavar="WxH",
+        help="the size TransDINO runs at in the pipeline (default: its run's training resolution)",
+    )
+    asm.add_argument(
+        "--mirror-mask",
+        action="store_true",
+        help="record in the manifest that the pipeline averages TransDINO with its run on the mirrored image",
+    )
+    asm.add_argument(
+        "--mask-threshold", type=float, help="TransDINO's probability above which a pixel is glass (default 0.5)"
+    )
     asm.set_defaults(handler=cmd_assemble)
     avg = stages.add_parser("average", help="a run folder whose network is the mean of several runs' weights")
     avg.add_argument("--stage", choices=STAGES[:4], required=True)
-    avg.add_argument("runs", type=Path, nargs="+", help="run folders (or weights directories) fine-tuned from one start")
+    avg.add_argument(
+        "runs", type=Path, nargs="+", help="run folders (or weights directories) fine-tuned from one start"
+    )
     avg.add_argument("--out", type=Path, required=True)
     avg.set_defaults(handler=cmd_average)
 
@@ -157,14 +237,27 @@ def cmd_train(args: argparse.Namespace) -> int:
     t0 = time.time()
     train_cache = _load_caches(args.data, native, args.cache)
     val_cache = _load_caches([val_path], native, args.cache)
-    log(f"data: {train_cache['rgb'].shape[0]} training frames, {val_cache['rgb'].shape[0]} validation frames "
-        f"({time.time() - t0:.1f} s to load)")
-    config = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, lr_min=args.lr_min,
-                         seed=args.seed, bf16=args.bf16, checkpoint_every=args.checkpoint_every, max_steps=args.max_steps)
+    log(
+        f"data: {train_cache['rgb'].shape[0]} training frames, {val_cache['rgb'].shape[0]} validation frames "
+        f"({time.time() - t0:.1f} s to load)"
+    )
+    config = TrainConfig(
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        lr_min=args.lr_min,
+        seed=args.seed,
+        bf16=args.bf16,
+        checkpoint_every=args.checkpoint_every,
+        max_steps=args.max_steps,
+    )
     torch.manual_seed(args.seed)
     task = _make_task(args, train_cache, val_cache)
     params = sum(p.numel() for m in task.trainable.values() for p in m.parameters())
-    log(f"stage {args.stage}: {params / 1e6:.3f} M trainable parameters, resolution {args.resolution[1]}x{args.resolution[0]}")
+    log(
+        f"stage {args.stage}: {params / 1e6:.3f} M trainable parameters, "
+        f"resolution {args.resolution[1]}x{args.resolution[0]}"
+    )
     recorder = _rerun_recorder(args.rerun, args.stage) if args.rerun else None
     summary = train(task, config, args.out, resume=args.resume, log=log, on_epoch_end=recorder)
     provenance = {
@@ -182,8 +275,18 @@ def cmd_train(args: argparse.Namespace) -> int:
         "bf16": args.bf16,
     }
     # The options that make this run differ from the paper's recipe, so the weights say how they were made.
-    for option in ("inputs", "bce_weight", "background_negatives", "blur_sigma", "denoise", "camera", "opaque_weight",
-                   "object_weight", "min_crop", "max_aspect"):
+    for option in (
+        "inputs",
+        "bce_weight",
+        "background_negatives",
+        "blur_sigma",
+        "denoise",
+        "camera",
+        "opaque_weight",
+        "object_weight",
+        "min_crop",
+        "max_aspect",
+    ):
         if hasattr(args, option):
             provenance[option] = getattr(args, option)
     if getattr(args, "config", None):
@@ -198,12 +301,11 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def _make_task(args, train_cache, val_cache):
     if args.stage == "mono":
-        from ghost.train.mono_task import MonoTask
-
         import dataclasses
 
         from ghost.downstream.mono import MonoLiteConfig
         from ghost.train.augment import CameraModel
+        from ghost.train.mono_task import MonoTask
 
         overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in dict(args.config or []).items()}
         initial = None
@@ -213,9 +315,16 @@ def _make_task(args, train_cache, val_cache):
             initial = load_mono(args.init)[0]
         base = initial.config if initial is not None else MonoLiteConfig(input_width=args.resolution[1])
         config = dataclasses.replace(base, **overrides)
-        task = MonoTask(train_cache, val_cache, args.resolution, config, val_limit=args.val_limit,
-                        object_weight=args.object_weight, max_aspect=args.max_aspect,
-                        camera=CameraModel() if args.camera else None)
+        task = MonoTask(
+            train_cache,
+            val_cache,
+            args.resolution,
+            config,
+            val_limit=args.val_limit,
+            object_weight=args.object_weight,
+            max_aspect=args.max_aspect,
+            camera=CameraModel() if args.camera else None,
+        )
         if initial is not None:
             task.model.load_state_dict(initial.state_dict())
         return task
@@ -242,8 +351,14 @@ def _rerun_recorder(path: Path, stage: str):
 def cmd_assemble(args: argparse.Namespace) -> int:
     from ghost.train.stages import assemble
 
-    root = assemble({s: getattr(args, s) for s in STAGES[:4]}, args.out, fp16=args.fp16, mask_size=args.mask_size,
-                    mirror_mask=args.mirror_mask, mask_threshold=args.mask_threshold)
+    root = assemble(
+        {s: getattr(args, s) for s in STAGES[:4]},
+        args.out,
+        fp16=args.fp16,
+        mask_size=args.mask_size,
+        mirror_mask=args.mirror_mask,
+        mask_threshold=args.mask_threshold,
+    )
     print(f"wrote {root}")
     print(json.dumps(json.loads((root / "manifest.json").read_text())["provenance"], indent=2))
     return 0
@@ -268,7 +383,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     names = sorted({k.split(".")[1] for k in tensors if k.startswith("model.")})
     for name in names:
         prefix = f"model.{name}."
-        state = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
+        state = {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
         saved = scalars.get("networks", {}).get(name)  # None in checkpoints older than the saved configs
         if name == "backbone":
             from ghost.backbones import LiteBackbone
@@ -283,19 +398,34 @@ def cmd_export(args: argparse.Namespace) -> int:
 
             module = MonoLite(MonoLiteConfig(**saved) if saved else MonoLiteConfig(input_width=args.resolution[1]))
             module.load_state_dict(state)
-            save_mono(args.run / "mono-lite", module, {"trained": True, "steps": scalars["step"], "wall_time_s": scalars["wall_time_s"],
-                                                       "seed": scalars["config"]["seed"], "note": "exported from a checkpoint"})
+            save_mono(
+                args.run / "mono-lite",
+                module,
+                {
+                    "trained": True,
+                    "steps": scalars["step"],
+                    "wall_time_s": scalars["wall_time_s"],
+                    "seed": scalars["config"]["seed"],
+                    "note": "exported from a checkpoint",
+                },
+            )
             continue
         else:
-            from ghost.models.registry import build_network, preset_config
             from ghost.checkpoint import LITE_BACKBONE_DIM
+            from ghost.models.registry import build_network, preset_config
 
             module = build_network(name, saved if saved is not None else preset_config(name, "lite", LITE_BACKBONE_DIM))
             config = module.config
         module.load_state_dict(state)
-        provenance = {"trained": True, "stage": args.stage, "steps": scalars["step"], "wall_time_s": round(scalars["wall_time_s"], 1),
-                      "seed": scalars["config"]["seed"], "epochs": scalars["config"]["epochs"],
-                      "note": f"exported from {folder} at step {scalars['step']}"}
+        provenance = {
+            "trained": True,
+            "stage": args.stage,
+            "steps": scalars["step"],
+            "wall_time_s": round(scalars["wall_time_s"], 1),
+            "seed": scalars["config"]["seed"],
+            "epochs": scalars["config"]["epochs"],
+            "note": f"exported from {folder} at step {scalars['step']}",
+        }
         save_run_stage(args.run, name, module, provenance, config)
         print(f"wrote {args.run / (name + '.safetensors')} (step {scalars['step']})")
     return 0

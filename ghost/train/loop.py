@@ -19,7 +19,7 @@ import math
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -103,8 +103,14 @@ def save_checkpoint(folder: Path, task: Task, optimizer: torch.optim.Optimizer, 
     save_file(tensors, str(tmp))
     tmp.replace(folder / "state.safetensors")
     # The networks' configs, so `ghost train export` rebuilds the same shapes (presets may be overridden).
-    configs = {name: dataclasses.asdict(m.config) for name, m in task.trainable.items() if dataclasses.is_dataclass(getattr(m, "config", None))}
-    (folder / "state.json.tmp").write_text(json.dumps({**scalars, "param_groups": groups, "networks": configs}, indent=2))
+    configs = {
+        name: dataclasses.asdict(m.config)
+        for name, m in task.trainable.items()
+        if dataclasses.is_dataclass(getattr(m, "config", None))
+    }
+    (folder / "state.json.tmp").write_text(
+        json.dumps({**scalars, "param_groups": groups, "networks": configs}, indent=2)
+    )
     (folder / "state.json.tmp").replace(folder / "state.json")
 
 
@@ -200,8 +206,15 @@ def train(
                 metrics = task.validate()
             for module in task.trainable.values():
                 module.train()
-            row = {"epoch": step / steps_per_epoch, "step": step, "lr": lr, "train_loss": running,
-                   "wall_time_s": round(wall_before + time.time() - start, 1), **logs, **metrics}
+            row = {
+                "epoch": step / steps_per_epoch,
+                "step": step,
+                "lr": lr,
+                "train_loss": running,
+                "wall_time_s": round(wall_before + time.time() - start, 1),
+                **logs,
+                **metrics,
+            }
             new = not csv_path.is_file()
             with csv_path.open("a", newline="") as f:
                 writer = csv.DictWriter(f, fieldnames=list(row))

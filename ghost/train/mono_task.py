@@ -27,8 +27,9 @@ def gradient_matching(error: torch.Tensor, valid: torch.Tensor, scales: int = 4)
     return total / scales
 
 
-def mono_loss(log_pred: torch.Tensor, depth: torch.Tensor, scale: torch.Tensor,
-              weight: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+def mono_loss(
+    log_pred: torch.Tensor, depth: torch.Tensor, scale: torch.Tensor, weight: torch.Tensor | None = None
+) -> tuple[torch.Tensor, dict[str, float]]:
     """``depth`` metric (0 = invalid); ``scale`` (B,) metric / canonical; ``weight`` optional per-pixel weights."""
     valid = (depth > 1e-3).float()
     if weight is not None:
@@ -44,10 +45,19 @@ def mono_loss(log_pred: torch.Tensor, depth: torch.Tensor, scale: torch.Tensor,
 
 
 class MonoTask:
-    def __init__(self, train: dict[str, torch.Tensor], val: dict[str, torch.Tensor], size: tuple[int, int],
-                 config: MonoLiteConfig | None = None, *, min_crop: float = 0.6, val_limit: int | None = None,
-                 object_weight: float = 1.0, max_aspect: float | None = None,
-                 camera: CameraModel | None = None) -> None:
+    def __init__(
+        self,
+        train: dict[str, torch.Tensor],
+        val: dict[str, torch.Tensor],
+        size: tuple[int, int],
+        config: MonoLiteConfig | None = None,
+        *,
+        min_crop: float = 0.6,
+        val_limit: int | None = None,
+        object_weight: float = 1.0,
+        max_aspect: float | None = None,
+        camera: CameraModel | None = None,
+    ) -> None:
         self.config = config or MonoLiteConfig(input_width=size[1])
         self.max_aspect = max_aspect
         self.camera = camera
@@ -66,11 +76,17 @@ class MonoTask:
         self.masks = torch.cat([train["mask"], torch.zeros_like(train["mask"])])
         self.num_items = self.images.shape[0]
         n = val["rgb"].shape[0] if val_limit is None else min(val_limit, val["rgb"].shape[0])
-        self.val = resize_batch({k: decode(k, v[:n]) for k, v in val.items() if k in ("rgb", "opaque_rgb", "depth", "mask", "K")}, size)
+        self.val = resize_batch(
+            {k: decode(k, v[:n]) for k, v in val.items() if k in ("rgb", "opaque_rgb", "depth", "mask", "K")}, size
+        )
 
     def loss(self, indices, generator):
-        batch = {"opaque_rgb": decode("opaque_rgb", self.images[indices]), "depth": decode("depth", self.depths[indices]),
-                 "mask": decode("mask", self.masks[indices]), "K": self.K[indices]}
+        batch = {
+            "opaque_rgb": decode("opaque_rgb", self.images[indices]),
+            "depth": decode("depth", self.depths[indices]),
+            "mask": decode("mask", self.masks[indices]),
+            "K": self.K[indices],
+        }
         batch = augment_batch(batch, self.size, generator, min_crop=self.min_crop, max_aspect=self.max_aspect)
         if self.camera is not None:
             batch["opaque_rgb"] = simulate_camera(batch["opaque_rgb"], generator, self.camera)
@@ -87,7 +103,9 @@ class MonoTask:
         gt, mask = self.val["depth"], self.val["mask"] > 0.5
         valid = gt > 1e-3
         for name in ("opaque_rgb", "rgb"):
-            preds = torch.cat([self.predict(self.val[name][i : i + 16], self.val["K"][i : i + 16]) for i in range(0, gt.shape[0], 16)])
+            preds = torch.cat(
+                [self.predict(self.val[name][i : i + 16], self.val["K"][i : i + 16]) for i in range(0, gt.shape[0], 16)]
+            )
             err = preds - gt
             inside = mask & valid
             out[f"{name}_rmse_mask"] = float(torch.sqrt((err[inside] ** 2).mean()))
@@ -99,5 +117,13 @@ class MonoTask:
         from ghost.downstream.mono import save_mono
 
         params = sum(p.numel() for p in self.model.parameters())
-        save_mono(out / "mono-lite", self.model, {**provenance, "parameters": params, "object_weight": self.object_weight,
-                                                  "loss": "L1 + SI + gradient matching on log canonical depth"})
+        save_mono(
+            out / "mono-lite",
+            self.model,
+            {
+                **provenance,
+                "parameters": params,
+                "object_weight": self.object_weight,
+                "loss": "L1 + SI + gradient matching on log canonical depth",
+            },
+        )

@@ -27,8 +27,18 @@ from torch.nn import functional as F
 
 from ghost import losses, metrics
 from ghost.backbones import EfficientNetLiteBackbone, LiteBackbone
-from ghost.checkpoint import (INIT_ONLY_FIELDS, LITE_BACKBONE_DIM, MANIFEST, build_backbone, load_backbone, load_module,
-                              load_network, read_manifest, save_module, save_stages)
+from ghost.checkpoint import (
+    INIT_ONLY_FIELDS,
+    LITE_BACKBONE_DIM,
+    MANIFEST,
+    build_backbone,
+    load_backbone,
+    load_module,
+    load_network,
+    read_manifest,
+    save_module,
+    save_stages,
+)
 from ghost.models.registry import DINO_READERS, NETWORKS, backbone_fields, build_network, preset_config
 from ghost.models.transdecomp import reconstruct
 from ghost.pipeline import MASK_THRESHOLD  # validation cuts at the pipeline's default, whatever a manifest ships
@@ -100,11 +110,22 @@ class StageTask:
 
     stage: str = ""
 
-    def __init__(self, train: dict[str, torch.Tensor], val: dict[str, torch.Tensor], size: tuple[int, int],
-                 *, upstream: dict[str, nn.Module], inputs: str = "gt", min_crop: float = 0.75,
-                 val_limit: int | None = None, net_size: str = "lite",
-                 config_overrides: dict[str, Any] | None = None, max_aspect: float | None = None,
-                 denoise: float = 0.0, camera: CameraModel | None = None) -> None:
+    def __init__(
+        self,
+        train: dict[str, torch.Tensor],
+        val: dict[str, torch.Tensor],
+        size: tuple[int, int],
+        *,
+        upstream: dict[str, nn.Module],
+        inputs: str = "gt",
+        min_crop: float = 0.75,
+        val_limit: int | None = None,
+        net_size: str = "lite",
+        config_overrides: dict[str, Any] | None = None,
+        max_aspect: float | None = None,
+        denoise: float = 0.0,
+        camera: CameraModel | None = None,
+    ) -> None:
         self.train_data = {k: v for k, v in train.items() if k in FIELDS}
         if denoise > 0:
             self.train_data["rgb"] = denoise_renders(self.train_data["rgb"], denoise)
@@ -129,15 +150,18 @@ class StageTask:
         fields = {f.name for f in dataclasses.fields(preset)}
         unknown = sorted(set(self.config_overrides) - fields)
         if unknown:
-            raise SystemExit(f"--config: {self.stage} has no field {', '.join(unknown)}; its fields: {', '.join(sorted(fields))}")
+            raise SystemExit(
+                f"--config: {self.stage} has no field {', '.join(unknown)}; its fields: {', '.join(sorted(fields))}"
+            )
         values = {k: tuple(v) if isinstance(v, list) else v for k, v in self.config_overrides.items()}
         return dataclasses.replace(preset, **values)
 
     def batch(self, indices: torch.Tensor, generator: torch.Generator) -> dict[str, torch.Tensor]:
         """Augmented frames; the camera model, when on, sees the image last, as a camera would."""
         raw = {k: decode(k, v[indices]) for k, v in self.train_data.items()}
-        b = self.stage_batch(augment_batch(raw, self.size, generator, min_crop=self.min_crop, max_aspect=self.max_aspect),
-                             generator)
+        b = self.stage_batch(
+            augment_batch(raw, self.size, generator, min_crop=self.min_crop, max_aspect=self.max_aspect), generator
+        )
         if self.camera is not None:
             b["rgb"] = simulate_camera(b["rgb"], generator, self.camera)
         return b
@@ -170,8 +194,13 @@ class StageTask:
 
     def export(self, out: Path, provenance: dict) -> None:
         for name, module in self.trainable.items():
-            save_run_stage(out, name, module, {**provenance, "parameters": sum(p.numel() for p in module.parameters())},
-                           module.spec() if name == "backbone" else getattr(module, "config", None))
+            save_run_stage(
+                out,
+                name,
+                module,
+                {**provenance, "parameters": sum(p.numel() for p in module.parameters())},
+                module.spec() if name == "backbone" else getattr(module, "config", None),
+            )
 
 
 class TransDINOTask(StageTask):
@@ -199,8 +228,9 @@ class TransDINOTask(StageTask):
 
     stage = "transdino"
 
-    def __init__(self, *args, bce_weight: float = 0.0, background_negatives: float = 0.0, blur_sigma: float = 0.0,
-                 **kwargs) -> None:
+    def __init__(
+        self, *args, bce_weight: float = 0.0, background_negatives: float = 0.0, blur_sigma: float = 0.0, **kwargs
+    ) -> None:
         super().__init__(*args, **kwargs)
         if not 0.0 <= background_negatives < 1.0:
             raise SystemExit(f"--background-negatives must lie in [0, 1), not {background_negatives}")
@@ -214,7 +244,9 @@ class TransDINOTask(StageTask):
         else:
             self.backbone = LiteBackbone(dim=LITE_BACKBONE_DIM).train()
         self.net = build_network("transdino", self.network_config(self.backbone))
-        self.trainable = {"transdino": self.net} if self.frozen_backbone else {"backbone": self.backbone, "transdino": self.net}
+        self.trainable = (
+            {"transdino": self.net} if self.frozen_backbone else {"backbone": self.backbone, "transdino": self.net}
+        )
         self.bce_weight = bce_weight
 
     def _features(self, rgb):
@@ -225,7 +257,9 @@ class TransDINOTask(StageTask):
 
     def stage_batch(self, b: dict[str, torch.Tensor], generator: torch.Generator) -> dict[str, torch.Tensor]:
         if self.background_negatives > 0:
-            shown_empty = (torch.rand(len(b["rgb"]), generator=generator) < self.background_negatives)[:, None, None, None]
+            shown_empty = (torch.rand(len(b["rgb"]), generator=generator) < self.background_negatives)[
+                :, None, None, None
+            ]
             b["rgb"] = torch.where(shown_empty, b["background"], b["rgb"])
             b["mask"] = b["mask"] * ~shown_empty
         b["rgb"] = random_blur(b["rgb"], generator, self.blur_sigma)
@@ -243,7 +277,11 @@ class TransDINOTask(StageTask):
     def export(self, out: Path, provenance: dict) -> None:
         super().export(out, provenance)
         if self.frozen_backbone:
-            note = "frozen, from the first TransDINO phase" if isinstance(self.backbone, LiteBackbone) else "frozen, ImageNet's"
+            note = (
+                "frozen, from the first TransDINO phase"
+                if isinstance(self.backbone, LiteBackbone)
+                else "frozen, ImageNet's"
+            )
             save_run_stage(out, "backbone", self.backbone, {**provenance, "note": note}, self.backbone.spec())
 
     def validate(self) -> dict[str, float]:
@@ -279,7 +317,10 @@ class TransDecompTask(StageTask):
         rec, alpha_mean = [], []
         for b in self.val_batches():
             alpha, fg = self.net(b["rgb"], b["mask"])
-            rec.append(losses.masked_l1_reconstruction(reconstruct(alpha, fg, b["background"]), b["rgb"], b["mask"]) * len(alpha))
+            rec.append(
+                losses.masked_l1_reconstruction(reconstruct(alpha, fg, b["background"]), b["rgb"], b["mask"])
+                * len(alpha)
+            )
             alpha_mean.append(((alpha * b["mask"]).flatten(1).sum(1) / b["mask"].flatten(1).sum(1).clamp(min=1)).sum())
         n = self.val["rgb"].shape[0]
         return {"val_rec_l1": float(sum(rec) / n), "val_alpha_mean": float(sum(alpha_mean) / n)}
@@ -332,8 +373,10 @@ class DAFNetTask(StageTask):
             errs_u.append(unoriented)
             weights.append(float((b["mask"] > 0.5).sum()))
         total = sum(weights)
-        return {"val_angle_deg": sum(e * w for e, w in zip(errs, weights)) / total,
-                "val_angle_unoriented_deg": sum(e * w for e, w in zip(errs_u, weights)) / total}
+        return {
+            "val_angle_deg": sum(e * w for e, w in zip(errs, weights)) / total,
+            "val_angle_unoriented_deg": sum(e * w for e, w in zip(errs_u, weights)) / total,
+        }
 
 
 class GeoSemTransNetTask(StageTask):
@@ -365,8 +408,16 @@ class GeoSemTransNetTask(StageTask):
     def loss(self, indices, generator):
         b = self.batch(indices, generator)
         gen, normal, mask, alpha, fg = self._forward(b)
-        total, terms = losses.geosemtransnet_loss(gen, image=b["rgb"], normal=normal, mask=mask, alpha=alpha,
-                                                  foreground=fg, opaque_rgb=b["opaque_rgb"], weights=self.weights)
+        total, terms = losses.geosemtransnet_loss(
+            gen,
+            image=b["rgb"],
+            normal=normal,
+            mask=mask,
+            alpha=alpha,
+            foreground=fg,
+            opaque_rgb=b["opaque_rgb"],
+            weights=self.weights,
+        )
         return total, {k: float(v.detach()) for k, v in terms.items()}
 
     def validate(self) -> dict[str, float]:
@@ -376,8 +427,9 @@ class GeoSemTransNetTask(StageTask):
             gen, normal, mask, alpha, fg = self._forward(b)
             k = len(gen)
             l1 += float(losses.opaque_supervision_loss(gen, b["opaque_rgb"], b["mask"])) * k
-            total, _ = losses.geosemtransnet_loss(gen, image=b["rgb"], normal=normal, mask=mask, alpha=alpha,
-                                                  foreground=fg, weights=paper_weights)
+            total, _ = losses.geosemtransnet_loss(
+                gen, image=b["rgb"], normal=normal, mask=mask, alpha=alpha, foreground=fg, weights=paper_weights
+            )
             paper += float(total) * k
             n += k
         return {"val_opaque_l1": l1 / n, "val_paper_loss": paper / n}
@@ -386,7 +438,12 @@ class GeoSemTransNetTask(StageTask):
 # Config fields that add a block which starts as the identity: ``--init`` from a network without
 # it (the field 0 there) loads every other tensor and leaves the block at its initialisation.
 GROWN_BLOCKS = {"transdino": {"image_skip_channels": "refine"}}
-TASKS = {"transdino": TransDINOTask, "transdecomp": TransDecompTask, "dafnet": DAFNetTask, "geosemtransnet": GeoSemTransNetTask}
+TASKS = {
+    "transdino": TransDINOTask,
+    "transdecomp": TransDecompTask,
+    "dafnet": DAFNetTask,
+    "geosemtransnet": GeoSemTransNetTask,
+}
 # What each stage needs from earlier runs, with ground-truth inputs and with predicted ones. TransDINO
 # has no inputs to predict; it takes a frozen backbone only when --backbone names one.
 NEEDS = {
@@ -397,8 +454,12 @@ NEEDS = {
 
 
 def make_task(args, train_cache, val_cache) -> StageTask:
-    runs = {"backbone": args.backbone, "transdino": args.backbone,
-            "transdecomp": args.transdecomp_run, "dafnet": args.dafnet_run}
+    runs = {
+        "backbone": args.backbone,
+        "transdino": args.backbone,
+        "transdecomp": args.transdecomp_run,
+        "dafnet": args.dafnet_run,
+    }
     if args.stage == "transdino":
         need = ("backbone",) if args.backbone else ()
     else:
@@ -416,10 +477,21 @@ def make_task(args, train_cache, val_cache) -> StageTask:
         # The backbone's fields come from the backbone trained on (see below).
         init_config = read_run_stage_info(args.init, args.stage)["config"]  # its weights are loaded below
         fixed = backbone_fields(args.stage, 0)
-        overrides = {**{k: v for k, v in init_config.items() if k not in INIT_ONLY_FIELDS and k not in fixed}, **overrides}
-    kwargs = dict(upstream=upstream, inputs=args.inputs, val_limit=args.val_limit, net_size=args.size,
-                  config_overrides=overrides, min_crop=args.min_crop, max_aspect=args.max_aspect,
-                  denoise=args.denoise, camera=CameraModel() if args.camera else None)
+        overrides = {
+            **{k: v for k, v in init_config.items() if k not in INIT_ONLY_FIELDS and k not in fixed},
+            **overrides,
+        }
+    kwargs = dict(
+        upstream=upstream,
+        inputs=args.inputs,
+        val_limit=args.val_limit,
+        net_size=args.size,
+        config_overrides=overrides,
+        min_crop=args.min_crop,
+        max_aspect=args.max_aspect,
+        denoise=args.denoise,
+        camera=CameraModel() if args.camera else None,
+    )
     if args.stage == "geosemtransnet":
         kwargs["opaque_weight"] = args.opaque_weight
     if args.stage == "transdino":
@@ -428,14 +500,19 @@ def make_task(args, train_cache, val_cache) -> StageTask:
         kwargs["blur_sigma"] = args.blur_sigma
     task = TASKS[args.stage](train_cache, val_cache, args.resolution, **kwargs)
     if args.init is not None:
-        keep_init = [block for field, block in GROWN_BLOCKS.get(args.stage, {}).items()
-                     if overrides.get(field) and not init_config.get(field)]
+        keep_init = [
+            block
+            for field, block in GROWN_BLOCKS.get(args.stage, {}).items()
+            if overrides.get(field) and not init_config.get(field)
+        ]
         # Onto another backbone: the blocks that read its features start afresh.
         new_config = dataclasses.asdict(task.net.config)
         if any(_as_list(init_config.get(k)) != _as_list(new_config[k]) for k in backbone_fields(args.stage, 0)):
             keep_init += DINO_READERS[args.stage]
         for name, module in task.trainable.items():
-            load_module(module, args.init / f"{name}.safetensors", keep_init=tuple(keep_init) if name == args.stage else ())
+            load_module(
+                module, args.init / f"{name}.safetensors", keep_init=tuple(keep_init) if name == args.stage else ()
+            )
         if args.stage == "transdino" and not task.frozen_backbone and (args.init / "backbone.safetensors").is_file():
             load_module(task.backbone, args.init / "backbone.safetensors")
     return task
@@ -457,30 +534,48 @@ def average_runs(runs: list[Path], stage: str, out: Path) -> Path:
     loaded = [load_run_stage(run, stage) for run in runs]
     configs = [json.dumps(info["config"], sort_keys=True) for _, info in loaded]
     if len(set(configs)) > 1:
-        raise SystemExit(f"ghost train average: the {stage} networks of {', '.join(map(str, runs))} differ in architecture")
+        raise SystemExit(
+            f"ghost train average: the {stage} networks of {', '.join(map(str, runs))} differ in architecture"
+        )
     if stage == "transdino":  # checked before anything is written
         (backbone, backbone_info), *others = [load_run_stage(run, "backbone") for run in runs]
         reference = backbone.state_dict()
-        if any(not torch.equal(other.state_dict()[key], value) for other, _ in others for key, value in reference.items()):
+        if any(
+            not torch.equal(other.state_dict()[key], value) for other, _ in others for key, value in reference.items()
+        ):
             raise SystemExit("ghost train average: the TransDINO runs were trained on different frozen backbones")
     states = [module.state_dict() for module, _ in loaded]
-    mean = {key: (sum(state[key].double() for state in states) / len(states)).to(value.dtype)
-            if value.is_floating_point() else value for key, value in states[0].items()}
+    mean = {
+        key: (sum(state[key].double() for state in states) / len(states)).to(value.dtype)
+        if value.is_floating_point()
+        else value
+        for key, value in states[0].items()
+    }
     network = loaded[0][0]
     network.load_state_dict(mean)
     out.mkdir(parents=True, exist_ok=True)
-    provenance = {**loaded[0][1]["provenance"], "averaged": [str(run) for run in runs],
-                  "steps": sum(info["provenance"].get("steps", 0) for _, info in loaded),
-                  "wall_time_s": round(sum(info["provenance"].get("wall_time_s", 0.0) for _, info in loaded), 1)}
+    provenance = {
+        **loaded[0][1]["provenance"],
+        "averaged": [str(run) for run in runs],
+        "steps": sum(info["provenance"].get("steps", 0) for _, info in loaded),
+        "wall_time_s": round(sum(info["provenance"].get("wall_time_s", 0.0) for _, info in loaded), 1),
+    }
     save_run_stage(out, stage, network, provenance, network.config)
     if stage == "transdino":
         save_run_stage(out, "backbone", backbone, backbone_info["provenance"], backbone.spec())
     return out
 
 
-def assemble(runs: dict[str, Path], out: Path, *, fp16: bool = False, model_size: tuple[int, int] | None = None,
-             mask_size: tuple[int, int] | None = None, mirror_mask: bool = False,
-             mask_threshold: float | None = None) -> Path:
+def assemble(
+    runs: dict[str, Path],
+    out: Path,
+    *,
+    fp16: bool = False,
+    model_size: tuple[int, int] | None = None,
+    mask_size: tuple[int, int] | None = None,
+    mirror_mask: bool = False,
+    mask_threshold: float | None = None,
+) -> Path:
     """A GHOST weights directory from four run folders (the backbone from the TransDINO run).
 
     ``model_size`` defaults to the TransDecomp run's resolution and ``mask_size`` to the TransDINO
@@ -494,9 +589,11 @@ def assemble(runs: dict[str, Path], out: Path, *, fp16: bool = False, model_size
         expected = backbone_fields(name, backbone.dim, backbone.layer_dims)
         got = {key: getattr(networks[name].config, key) for key in expected}
         if any(_as_list(got[key]) != _as_list(value) for key, value in expected.items()):
-            raise SystemExit(f"ghost train assemble: the {name} of {runs[name]} was trained on another backbone "
-                             f"({got}) than the TransDINO run's {backbone.spec()} ({expected}); train it with "
-                             f"--backbone naming the same backbone")
+            raise SystemExit(
+                f"ghost train assemble: the {name} of {runs[name]} was trained on another backbone "
+                f"({got}) than the TransDINO run's {backbone.spec()} ({expected}); train it with "
+                f"--backbone naming the same backbone"
+            )
     first = provenance["stages"]["transdino"]
     provenance.update(
         data=first.get("data"),
@@ -508,9 +605,17 @@ def assemble(runs: dict[str, Path], out: Path, *, fp16: bool = False, model_size
     if model_size is None:
         model_size = tuple(provenance["stages"]["transdecomp"].get("resolution", (256, 256)))
     mask_size = tuple(mask_size or first.get("resolution", model_size))
-    root = save_stages(out, size="lite", backbone_spec=backbone.spec(),
-                       backbone=backbone, networks=networks, provenance=provenance,
-                       dtype=torch.float16 if fp16 else None, model_size=model_size,
-                       mask_size=mask_size if mask_size != tuple(model_size) else None, mirror_mask=mirror_mask,
-                       mask_threshold=mask_threshold)
+    root = save_stages(
+        out,
+        size="lite",
+        backbone_spec=backbone.spec(),
+        backbone=backbone,
+        networks=networks,
+        provenance=provenance,
+        dtype=torch.float16 if fp16 else None,
+        model_size=model_size,
+        mask_size=mask_size if mask_size != tuple(model_size) else None,
+        mirror_mask=mirror_mask,
+        mask_threshold=mask_threshold,
+    )
     return root

@@ -29,8 +29,12 @@ def _png_declaring(width: int, height: int, bit_depth: int, colour_type: int) ->
         return len(body).to_bytes(4, "big") + kind + body + zlib.crc32(kind + body).to_bytes(4, "big")
 
     header = struct.pack(">II", width, height) + bytes([bit_depth, colour_type, 0, 0, 0])
-    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(b"\x00" * 4096))
-            + chunk(b"IEND", b""))
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", header)
+        + chunk(b"IDAT", zlib.compress(b"\x00" * 4096))
+        + chunk(b"IEND", b"")
+    )
 
 
 def _exr_declaring(width: int, height: int, channels: int) -> bytes:
@@ -40,8 +44,13 @@ def _exr_declaring(width: int, height: int, channels: int) -> bytes:
     entry = struct.pack("<iB3xii", 2, 0, 1, 1)  # FLOAT samples, linear 0, x/y sampling 1
     chlist = b"".join(f"C{i:02d}".encode() + b"\x00" + entry for i in range(channels)) + b"\x00"
     window = struct.pack("<4i", 0, 0, width - 1, height - 1)
-    return (b"\x76\x2f\x31\x01\x02\x00\x00\x00" + attribute(b"channels", b"chlist", chlist)
-            + attribute(b"dataWindow", b"box2i", window) + attribute(b"displayWindow", b"box2i", window) + b"\x00")
+    return (
+        b"\x76\x2f\x31\x01\x02\x00\x00\x00"
+        + attribute(b"channels", b"chlist", chlist)
+        + attribute(b"dataWindow", b"box2i", window)
+        + attribute(b"displayWindow", b"box2i", window)
+        + b"\x00"
+    )
 
 
 @pytest.fixture(scope="module")

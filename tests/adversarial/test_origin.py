@@ -51,12 +51,15 @@ def test_allow_origin_adds_a_page(tmp_path):
 
 
 def test_a_handshake_with_two_origins_is_refused(served):
+    import viser
     from websockets.sync.client import connect
 
-    import viser
-
     with wall_clock(30), pytest.raises(InvalidStatus) as refused:
-        connect(f"ws://127.0.0.1:{served.port}/", origin=f"http://127.0.0.1:{served.port}",
-                additional_headers={"Origin": "http://evil.example"}, subprotocols=[f"viser-v{viser.__version__}"],
-                open_timeout=15)
+        connect(
+            f"ws://127.0.0.1:{served.port}/",
+            origin=f"http://127.0.0.1:{served.port}",
+            additional_headers={"Origin": "http://evil.example"},
+            subprotocols=[f"viser-v{viser.__version__}"],
+            open_timeout=15,
+        )
     assert refused.value.response.status_code == 403

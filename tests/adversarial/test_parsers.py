@@ -59,8 +59,10 @@ PNG_CASES = {
     "first chunk not IHDR": PNG_SIGNATURE + _chunk(b"tEXt", b"a" * 20) + _chunk(b"IEND", b""),
     "4 billion pixels wide": PNG_SIGNATURE + _chunk(b"IHDR", struct.pack(">II", 2**32 - 1, 1) + bytes([8, 2, 0, 0, 0])),
     "unknown colour type": PNG_SIGNATURE + _chunk(b"IHDR", struct.pack(">II", 64, 64) + bytes([8, 5, 0, 0, 0])),
-    "IDAT that is not zlib": PNG_SIGNATURE + _chunk(b"IHDR", struct.pack(">II", 64, 64) + bytes([8, 2, 0, 0, 0]))
-    + _chunk(b"IDAT", b"\xff" * 1000) + _chunk(b"IEND", b""),
+    "IDAT that is not zlib": PNG_SIGNATURE
+    + _chunk(b"IHDR", struct.pack(">II", 64, 64) + bytes([8, 2, 0, 0, 0]))
+    + _chunk(b"IDAT", b"\xff" * 1000)
+    + _chunk(b"IEND", b""),
 }
 
 
@@ -78,10 +80,12 @@ def _npy(header: dict, body: bytes = b"", version: tuple[int, int] = (1, 0)) -> 
 
 
 NPY_CASES = {
-    "declares 80 GB in 100 bytes": _npy({"descr": "<f8", "fortran_order": False, "shape": (100_000, 100_000)},
-                                        b"\x00" * 100),
-    "declares more rows than it holds": _npy({"descr": "<f4", "fortran_order": False, "shape": (2000, 2000)},
-                                             b"\x00" * 4000),
+    "declares 80 GB in 100 bytes": _npy(
+        {"descr": "<f8", "fortran_order": False, "shape": (100_000, 100_000)}, b"\x00" * 100
+    ),
+    "declares more rows than it holds": _npy(
+        {"descr": "<f4", "fortran_order": False, "shape": (2000, 2000)}, b"\x00" * 4000
+    ),
     "object array": _npy({"descr": "|O", "fortran_order": False, "shape": (2,)}, b"\x00" * 16),
     "header length past the end": b"\x93NUMPY\x02\x00" + struct.pack("<I", 2**31) + b"{",
     "not a header": b"\x93NUMPY\x01\x00\x10\x00" + b"not python at all",

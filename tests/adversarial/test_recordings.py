@@ -23,8 +23,9 @@ def _photo(h: int, w: int, seed: int) -> bytes:
 
 
 def _verify(path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(path)], capture_output=True, text=True,
-                          timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "rerun", "rrd", "verify", str(path)], capture_output=True, text=True, timeout=120
+    )
 
 
 def _run(tab, photo_button: str, seed: int, size=(480, 640)) -> None:
