@@ -48,7 +48,8 @@ def _check(x: torch.Tensor, name: str, channels: int | None = None) -> torch.Ten
         raise ValueError(f"{name} must be (B, C, H, W), got shape {tuple(x.shape)}")
     if channels is not None and x.shape[1] != channels:
         raise ValueError(f"{name} must have {channels} channel(s), got shape {tuple(x.shape)}")
-    return x.float()
+    # Half-precision inputs (bf16 autocast) are summed in float32; float64 stays float64 (gradcheck).
+    return x if x.dtype == torch.float64 else x.float()
 
 
 def _masked_mean(values: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:

@@ -413,3 +413,45 @@ def test_bad_shapes_are_rejected():
         L.total_variation(torch.rand(2, 2))
     with pytest.raises(ValueError, match="non-zero"):
         L.lambertian_shading(torch.rand(1, 3, 2, 2), (0, 0, 0))
+
+
+def _gradcheck_inputs(seed: int = 0):
+    """Random float64 inputs on a 2x6x6 batch with a fixed binary mask (its second image empty)."""
+    g = torch.Generator().manual_seed(seed)
+
+    def rand(*shape):
+        return torch.rand(*shape, generator=g, dtype=torch.float64)
+
+    mask = torch.zeros(2, 1, 6, 6, dtype=torch.float64)
+    mask[0, :, 1:5, 2:5] = 1
+    normals = torch.nn.functional.normalize(rand(2, 3, 6, 6) - 0.5, dim=1) + torch.tensor([0, 0, -1.0]).view(1, 3, 1, 1)
+    return rand, mask, normals
+
+
+@pytest.mark.parametrize(
+    "name",
+    ["dice", "iou", "rec", "tv", "vmf", "smooth", "sfs", "grad", "fg", "bound", "opaque"],
+)
+def test_masked_losses_have_the_gradients_their_formulas_imply(name):
+    """torch.autograd.gradcheck in float64: each loss's analytic gradient matches finite differences
+    with respect to every network output it takes (the mask and the targets are constants)."""
+    rand, mask, normals = _gradcheck_inputs()
+    rgb, target_rgb = rand(2, 3, 6, 6), rand(2, 3, 6, 6)
+    alpha, kappa = rand(2, 1, 6, 6), 0.5 + rand(2, 1, 6, 6)
+    cases = {
+        "dice": (lambda x: L.dice_loss(x, mask), rand(2, 1, 6, 6) - 0.5),
+        "iou": (lambda x: L.iou_loss(x, mask), rand(2, 1, 6, 6) - 0.5),
+        "rec": (lambda x: L.masked_l1_reconstruction(x, target_rgb, mask), rgb),
+        "tv": (L.total_variation, rand(2, 1, 6, 6)),
+        "vmf": (lambda n, k: L.vmf_nll(n, k, normals.flip(1), mask), normals, kappa),
+        "smooth": (lambda n, a: L.edge_aware_smoothness(n, a, mask=mask), normals, alpha),
+        "sfs": (lambda x, n: L.shape_from_shading_loss(x, n, mask), rgb, normals),
+        "grad": (lambda x, n: L.gradient_consistency_loss(x, n, mask), rgb, normals),
+        "fg": (lambda x, f, a: L.foreground_consistency_loss(x, f, a, mask), rgb, rand(2, 1, 6, 6), alpha),
+        "bound": (lambda x: L.boundary_loss(x, target_rgb, mask, band_px=1), rgb),
+        "opaque": (lambda x: L.opaque_supervision_loss(x, target_rgb, mask), rgb),
+    }
+    loss, *inputs = cases[name]
+    inputs = [x.detach().clone().requires_grad_(True) for x in inputs]
+    assert loss(*inputs).dtype == torch.float64
+    assert torch.autograd.gradcheck(loss, inputs, eps=1e-6, atol=1e-5)
