@@ -110,9 +110,16 @@ def test_an_8_bit_photo_reaches_each_model_on_the_unit_scale(module: str) -> Non
     photo = np.random.default_rng(5).integers(0, 256, (H, W, 3)).astype(np.uint8)
     as_int, _ = preprocess(photo, K_INPUT)
     as_float, _ = preprocess(photo.astype(np.float32) / 255, K_INPUT)
+    assert as_int.keys() == as_float.keys()
+    images = [key for key, value in as_float.items() if isinstance(value, np.ndarray) and value.ndim >= 3]
+    assert images, f"{module}.preprocess returned no image array: {sorted(as_float)}"
     for key, value in as_float.items():
         if isinstance(value, np.ndarray):
             np.testing.assert_allclose(as_int[key], value, atol=1e-6, err_msg=key)
+        else:
+            assert as_int[key] == value, key
+    # Not clipped to white: the model sees the photo's spread of values, not a constant image.
+    assert all(np.ptp(as_float[key]) > 0.5 for key in images), module
 
 
 def test_mono_lite_reads_an_8_bit_photo_on_the_unit_scale() -> None:
