@@ -7,7 +7,8 @@ and waits while more than ``MAX_QUEUED_PARTS`` of them are still waiting to go o
 a few MB whatever the file's size.
 
 The wait reads viser's per-client message buffer; where a viser release renames it, parts are sent
-without waiting (the memory of the old behaviour, never an error).
+without waiting (the memory of the old behaviour, never an error). The connection itself comes from
+``ghost_viz.viser_internals``.
 """
 
 from __future__ import annotations
@@ -18,7 +19,8 @@ import uuid
 from pathlib import Path
 from typing import Any
 
-from viser import _messages
+from ghost_viz.viser_internals import connection as client_connection
+from ghost_viz.viser_internals import messages as _messages
 
 CHUNK_BYTES = 1024 * 1024
 MAX_QUEUED_PARTS = 8
@@ -37,7 +39,9 @@ def send_file(client: Any, path: Path, filename: str, *, timeout: float = 600.0)
     Raises TimeoutError when the browser takes longer than ``timeout`` to receive it, ConnectionError
     when the tab closes meanwhile.
     """
-    connection = client._websock_connection
+    connection = client_connection(client)
+    if connection is None:
+        raise ConnectionError(f"{filename}: this viser has no per-client connection to stream on")
     size = path.stat().st_size
     parts = math.ceil(size / CHUNK_BYTES)
     transfer = uuid.uuid4().hex

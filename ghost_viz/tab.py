@@ -26,7 +26,7 @@ import viser
 
 from ghost import geometry
 from ghost.data import Sample
-from ghost_viz import download, export
+from ghost_viz import download, export, viser_internals
 from ghost_viz.engine import STAGE_LABELS
 from ghost_viz.inputs import (
     UploadError,
@@ -164,9 +164,7 @@ class Tab:
     def _take(handle: viser.GuiUploadButtonHandle) -> tuple[str, bytes]:
         """The uploaded file's name and bytes; viser's own copy is dropped (up to 50 MB per button)."""
         upload = handle.value
-        impl = getattr(handle, "_impl", None)
-        if impl is not None and hasattr(impl, "value"):
-            impl.value = viser.UploadedFile(name=upload.name, content=b"")
+        viser_internals.drop_upload_copy(handle)
         if not upload.content:
             raise UploadError(f"{export.safe_stem(upload.name, 'the upload')} is empty")
         return upload.name, upload.content
@@ -477,8 +475,7 @@ class Tab:
 
     def _camera_ready(self) -> bool:
         """Whether the browser has reported its camera (a view set before that is overwritten)."""
-        state = getattr(self.client.camera, "_state", None)
-        return state is None or getattr(state, "update_timestamp", 1.0) != 0.0
+        return viser_internals.camera_reported(self.client.camera)
 
     def _on_camera(self, camera: Any) -> None:
         if not self._camera_set and self.clouds:

@@ -140,9 +140,9 @@ class FakeClient:
 
 def set_upload(handle: Any, name: str, content: bytes) -> None:
     """What viser does when a file arrives: set the button's value (tests then call the handler)."""
-    import viser
+    from ghost_viz.viser_internals import set_upload as set_value
 
-    handle._impl.value = viser.UploadedFile(name=name, content=content)
+    assert set_value(handle, name, content), "viser's upload button no longer takes a value this way"
 
 
 def wait_http(url: str, timeout: float = 15.0) -> None:
@@ -306,7 +306,7 @@ class WireClient:
 
     def send_camera(self) -> None:
         """The message after which viser counts the client as connected (and the app opens its tab)."""
-        from viser import _messages
+        from ghost_viz.viser_internals import messages as _messages
 
         self.send(
             _messages.ViewerCameraMessage(
@@ -344,7 +344,7 @@ class WireClient:
 
     def click(self, label: str, timeout: float = 60.0) -> None:
         """Press the button labelled ``label``, as the browser does (its value set to True)."""
-        from viser import _messages
+        from ghost_viz.viser_internals import messages as _messages
 
         button = self.wait_for(lambda m: m.get("type") == "GuiButtonMessage" and m["props"]["label"] == label, timeout)
         self.send(_messages.GuiUpdateMessage(uuid=button["uuid"], updates={"value": True}))
@@ -391,7 +391,7 @@ class WireClient:
         """
         import uuid
 
-        from viser import _messages
+        from ghost_viz.viser_internals import messages as _messages
 
         parts = parts if parts is not None else [data[i : i + part_bytes] for i in range(0, len(data), part_bytes)]
         transfer = uuid.uuid4().hex

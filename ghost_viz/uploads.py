@@ -11,7 +11,7 @@ its buffered parts, as soon as:
 Dropping it also tells the browser that the transfer is over (a final acknowledgement), so its
 "Uploading" spinner ends, and the tab gets a red notification that says why.
 
-This reaches into viser's upload bookkeeping (``_current_file_upload_states``); if a viser release renames
+This reaches into viser's upload bookkeeping (``ghost_viz.viser_internals``); if a viser release renames
 it, the watch is not installed and uploads are still capped after they arrive (``inputs.check_size``).
 """
 
@@ -21,10 +21,10 @@ import logging
 from collections.abc import Callable
 from typing import Any
 
-from viser import _messages
-
+from ghost_viz import viser_internals
 from ghost_viz.export import safe_stem
 from ghost_viz.inputs import MAX_UPLOAD_BYTES
+from ghost_viz.viser_internals import messages as _messages
 
 log = logging.getLogger(__name__)
 
@@ -42,9 +42,8 @@ class UploadLimits:
 
     @classmethod
     def watch(cls, client: Any, notify: Callable[[str, str], None]) -> UploadLimits | None:
-        connection = getattr(client, "_websock_connection", None)
-        uploads = getattr(client.gui, "_current_file_upload_states", None)
-        if connection is None or not isinstance(uploads, dict):
+        connection, uploads = viser_internals.connection(client), viser_internals.upload_states(client)
+        if connection is None or uploads is None:
             return None
         limits = cls(connection, uploads, notify)
         connection.register_handler(_messages.FileTransferStartUpload, limits.on_start)

@@ -69,7 +69,7 @@ def test_an_oversize_declaration_is_refused_at_once_and_the_spinner_ends(served)
 
 
 def test_a_transfer_in_a_million_tiny_parts_is_refused_at_once(served):
-    from viser import _messages
+    from ghost_viz.viser_internals import messages as _messages
 
     with wall_clock(60):
         tab = served.tab()
