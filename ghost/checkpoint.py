@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import warnings
 from pathlib import Path
 from typing import Any, Literal
 
@@ -130,7 +131,69 @@ def build_backbone(spec: dict[str, Any], root: Path) -> nn.Module:
     raise CheckpointError(f"{root / MANIFEST}: unknown backbone kind {spec['kind']!r}")
 
 
-def read_manifest(root: Path) -> dict[str, Any]:
+@dataclasses.dataclass
+class Manifest:
+    """``manifest.json`` as a record (the module docstring describes each entry).
+
+    ``model_size``, ``mask_size`` and ``mask_threshold`` are None where the manifest leaves them out:
+    the pipeline then uses the paper's 256x256, ``model_size`` and 0.5.
+    """
+
+    size: str
+    backbone: dict[str, Any]
+    stages: dict[str, dict[str, Any]]
+    provenance: dict[str, Any]
+    sha256: dict[str, str] = dataclasses.field(default_factory=dict)
+    model_size: tuple[int, int] | None = None
+    mask_size: tuple[int, int] | None = None
+    mirror_mask: bool = False
+    mask_threshold: float | None = None
+
+    REQUIRED = ("size", "backbone", "stages", "provenance")
+
+    @property
+    def trained(self) -> bool:
+        return bool(self.provenance.get("trained", False))
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any], source: Path | str = MANIFEST) -> Manifest:
+        """The record of a parsed manifest; unknown entries are ignored with a warning.
+
+        Raises:
+            CheckpointError: another format version, or a required entry missing.
+        """
+        version = data.get("format_version")
+        if version != FORMAT_VERSION:
+            raise CheckpointError(f"{source} has format_version {version!r}; this GHOST reads version {FORMAT_VERSION}")
+        for key in cls.REQUIRED:
+            if key not in data:
+                raise CheckpointError(f"{source} lacks the {key!r} entry")
+        fields = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - fields - {"format_version"})
+        if unknown:
+            warnings.warn(f"{source}: ignoring unknown entries {unknown}", stacklevel=2)
+        values = {key: data[key] for key in fields if key in data}
+        for key in ("model_size", "mask_size"):
+            if values.get(key) is not None:
+                values[key] = (int(values[key][0]), int(values[key][1]))
+        return cls(**values)
+
+    def to_json(self) -> dict[str, Any]:
+        """The manifest's JSON object; the optional entries only where they are set."""
+        data = {"format_version": FORMAT_VERSION, "size": self.size, "backbone": self.backbone,
+                "stages": self.stages, "provenance": self.provenance, "sha256": self.sha256}  # fmt: skip
+        if self.model_size is not None:
+            data["model_size"] = list(self.model_size)
+        if self.mask_size is not None:
+            data["mask_size"] = list(self.mask_size)
+        if self.mirror_mask:
+            data["mirror_mask"] = True
+        if self.mask_threshold is not None:
+            data["mask_threshold"] = float(self.mask_threshold)
+        return data
+
+
+def read_manifest(root: Path) -> Manifest:
     path = root / MANIFEST
     if not root.is_dir():
         raise CheckpointError(
@@ -140,21 +203,17 @@ def read_manifest(root: Path) -> dict[str, Any]:
     if not path.is_file():
         raise CheckpointError(f"{root} is not a GHOST weights directory: {path} is missing")
     try:
-        manifest = json.loads(path.read_text())
+        data = json.loads(path.read_text())
     except json.JSONDecodeError as error:
         raise CheckpointError(f"{path} is not valid JSON: {error}") from error
-    version = manifest.get("format_version")
-    if version != FORMAT_VERSION:
-        raise CheckpointError(f"{path} has format_version {version!r}; this GHOST reads version {FORMAT_VERSION}")
-    for key in ("size", "backbone", "stages", "provenance"):
-        if key not in manifest:
-            raise CheckpointError(f"{path} lacks the {key!r} entry")
-    return manifest
+    if not isinstance(data, dict):
+        raise CheckpointError(f"{path} holds {type(data).__name__}, not a JSON object")
+    return Manifest.from_json(data, path)
 
 
 def load_stages(
     root: str | Path, *, dinov3: str | Path | None = None
-) -> tuple[nn.Module, dict[str, nn.Module], dict[str, Any]]:
+) -> tuple[nn.Module, dict[str, nn.Module], Manifest]:
     """Load the backbone and the four networks of a weights directory, in eval mode.
 
     Args:
@@ -170,18 +229,18 @@ def load_stages(
     return backbone, {name: load_network(root, manifest, name) for name in NETWORKS}, manifest
 
 
-def load_backbone(root: Path, manifest: dict[str, Any], spec: dict[str, Any] | None = None) -> nn.Module:
+def load_backbone(root: Path, manifest: Manifest, spec: dict[str, Any] | None = None) -> nn.Module:
     """The backbone of a weights directory (``spec`` overrides the manifest's), in eval mode."""
-    spec = dict(manifest["backbone"]) if spec is None else spec
+    spec = dict(manifest.backbone) if spec is None else spec
     backbone = build_backbone(spec, root)
     if stores_backbone(spec):
-        load_module(backbone, root / BACKBONE_FILE, manifest.get("sha256", {}).get(BACKBONE_FILE))
+        load_module(backbone, root / BACKBONE_FILE, manifest.sha256.get(BACKBONE_FILE))
     return backbone.eval()
 
 
-def load_network(root: Path, manifest: dict[str, Any], name: str) -> nn.Module:
+def load_network(root: Path, manifest: Manifest, name: str) -> nn.Module:
     """One of the four networks of a weights directory, checked against the manifest, in eval mode."""
-    entry = manifest["stages"].get(name)
+    entry = manifest.stages.get(name)
     if entry is None:
         raise CheckpointError(f"{root / MANIFEST} has no entry for stage {name!r}")
     config = {**entry["config"], **{key: None for key in INIT_ONLY_FIELDS if key in entry["config"]}}
@@ -189,7 +248,7 @@ def load_network(root: Path, manifest: dict[str, Any], name: str) -> nn.Module:
         network = build_network(name, config)
     except TypeError as error:
         raise CheckpointError(f"{root / MANIFEST}: the config of stage {name!r} is invalid: {error}") from error
-    load_module(network, root / entry["file"], manifest.get("sha256", {}).get(entry["file"]))
+    load_module(network, root / entry["file"], manifest.sha256.get(entry["file"]))
     return network.eval()
 
 
@@ -230,23 +289,18 @@ def save_stages(
         # built for training; the saved tensors carry those weights, and the path would not exist elsewhere.
         config.update({key: None for key in INIT_ONLY_FIELDS if key in config})
         stages[name] = {"config": config, "file": file}
-    manifest = {
-        "format_version": FORMAT_VERSION,
-        "size": size,
-        "backbone": backbone_spec,
-        "stages": stages,
-        "provenance": provenance,
-        "sha256": hashes,
-    }
-    if model_size is not None:
-        manifest["model_size"] = [int(model_size[0]), int(model_size[1])]
-    if mask_size is not None:
-        manifest["mask_size"] = [int(mask_size[0]), int(mask_size[1])]
-    if mirror_mask:
-        manifest["mirror_mask"] = True
-    if mask_threshold is not None:
-        manifest["mask_threshold"] = float(mask_threshold)
-    (root / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+    manifest = Manifest(
+        size=size,
+        backbone=backbone_spec,
+        stages=stages,
+        provenance=provenance,
+        sha256=hashes,
+        model_size=None if model_size is None else (int(model_size[0]), int(model_size[1])),
+        mask_size=None if mask_size is None else (int(mask_size[0]), int(mask_size[1])),
+        mirror_mask=bool(mirror_mask),
+        mask_threshold=None if mask_threshold is None else float(mask_threshold),
+    )
+    (root / MANIFEST).write_text(json.dumps(manifest.to_json(), indent=2) + "\n")
     return root
 
 

@@ -30,7 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ghost.checkpoint import default_weights_dir, load_stages
+from ghost.checkpoint import Manifest, default_weights_dir, load_stages
 from ghost.data.io import to_unit_float
 from ghost.inference import compile_for_inference, prepare_for_inference
 from ghost.layers import GhostLayers, Override
@@ -99,7 +99,7 @@ class GhostPipeline:
         mirror_mask: bool = False,
         mask_threshold: float = MASK_THRESHOLD,
         trained: bool = True,
-        manifest: dict | None = None,
+        manifest: Manifest | None = None,
         bf16: bool = False,
         compile: bool = False,
     ) -> None:
@@ -121,7 +121,7 @@ class GhostPipeline:
         if len(self.mask_size) != 2 or min(self.mask_size) <= 0:
             raise ValueError(f"mask_size must be (H, W) with positive sides, got {mask_size}")
         self.trained = trained
-        self.manifest = manifest or {}
+        self.manifest = manifest
         # stage name -> {key of the stage's inputs: its model-resolution outputs}, least recent first.
         # The networks are deterministic in eval mode, so equal inputs give equal outputs.
         self._cache: dict[str, OrderedDict] = {}
@@ -138,17 +138,15 @@ class GhostPipeline:
         """Load a weights directory (default: the embedded GHOST-lite in assets/). ``bf16`` and
         ``compile`` as for the constructor."""
         backbone, networks, manifest = load_stages(weights or default_weights_dir(), dinov3=dinov3)
-        trained = bool(manifest["provenance"].get("trained", False))
-        # Weights trained below the paper's 256x256 (the lite ones, on a CPU) record their resolution.
-        model_size = tuple(manifest.get("model_size", MODEL_SIZE))
         return cls(
             backbone,
             networks,
-            model_size=model_size,
-            mask_size=manifest.get("mask_size"),
-            mirror_mask=manifest.get("mirror_mask", False),
-            mask_threshold=manifest.get("mask_threshold", MASK_THRESHOLD),
-            trained=trained,
+            # Weights trained below the paper's 256x256 (the lite ones, on a CPU) record their resolution.
+            model_size=manifest.model_size or MODEL_SIZE,
+            mask_size=manifest.mask_size,
+            mirror_mask=manifest.mirror_mask,
+            mask_threshold=MASK_THRESHOLD if manifest.mask_threshold is None else manifest.mask_threshold,
+            trained=manifest.trained,
             manifest=manifest,
             bf16=bf16,
             compile=compile,

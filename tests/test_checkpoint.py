@@ -32,10 +32,10 @@ def test_round_trip_is_bit_exact(lite_dir, tmp_path):
     copy = save_stages(
         tmp_path / "copy",
         size="lite",
-        backbone_spec=manifest["backbone"],
+        backbone_spec=manifest.backbone,
         backbone=backbone,
         networks=networks,
-        provenance=manifest["provenance"],
+        provenance=manifest.provenance,
     )
     for name in ["backbone", *NETWORKS]:
         a = load_file(str(lite_dir / f"{name}.safetensors"))
@@ -131,13 +131,30 @@ def test_pretrained_resnet_path_is_not_needed_to_reload(tmp_path):
     saved = save_stages(
         tmp_path / "trained",
         size="lite",
-        backbone_spec=manifest["backbone"],
+        backbone_spec=manifest.backbone,
         backbone=backbone,
         networks=networks,
-        provenance=manifest["provenance"],
+        provenance=manifest.provenance,
     )
     shutil.rmtree(resnet_dir)
     assert json.loads((saved / "manifest.json").read_text())["stages"]["transdino"]["config"]["resnet_weights"] is None
     _, reloaded, _ = load_stages(saved)
     for key, value in networks["transdino"].state_dict().items():
         assert torch.equal(value, reloaded["transdino"].state_dict()[key]), key
+
+
+def test_manifest_record_round_trips_and_reads_older_manifests_with_a_warning(lite_dir):
+    """`Manifest.from_json(m).to_json() == m` for the shipped manifest; a manifest with an entry this
+    GHOST does not know still loads, with a warning that names the entry."""
+    from ghost.checkpoint import DEFAULT_WEIGHTS_DIR, Manifest
+
+    shipped = json.loads((DEFAULT_WEIGHTS_DIR / "manifest.json").read_text())
+    record = Manifest.from_json(shipped)
+    assert record.to_json() == shipped
+    assert record.model_size == (192, 256) and record.mask_size == (288, 384) and record.mirror_mask
+    assert record.mask_threshold == 0.4 and record.trained
+
+    untrained = json.loads((lite_dir / "manifest.json").read_text())
+    assert Manifest.from_json(untrained).to_json() == untrained  # no optional entries written
+    with pytest.warns(UserWarning, match="unknown entries \\['legacy_note'\\]"):
+        assert Manifest.from_json({**untrained, "legacy_note": "v0"}).size == "lite"

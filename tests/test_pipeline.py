@@ -116,10 +116,10 @@ def test_manifest_model_size_is_used(tmp_path):
     root = save_stages(
         tmp_path / "w128",
         size="lite",
-        backbone_spec=manifest["backbone"],
+        backbone_spec=manifest.backbone,
         backbone=backbone,
         networks=networks,
-        provenance=manifest["provenance"],
+        provenance=manifest.provenance,
         model_size=(128, 160),
     )
     layers = GhostPipeline.from_pretrained(root)(np.random.default_rng(4).random((90, 120, 3), dtype=np.float32))
@@ -134,10 +134,10 @@ def test_manifest_mask_size_mirror_and_threshold_reach_transdino(tmp_path):
     root = save_stages(
         tmp_path / "wm",
         size="lite",
-        backbone_spec=manifest["backbone"],
+        backbone_spec=manifest.backbone,
         backbone=backbone,
         networks=networks,
-        provenance=manifest["provenance"],
+        provenance=manifest.provenance,
         model_size=(128, 160),
         mask_size=(192, 224),
         mirror_mask=True,
@@ -162,10 +162,10 @@ def test_manifest_mask_size_mirror_and_threshold_reach_transdino(tmp_path):
     bad = save_stages(
         tmp_path / "bad",
         size="lite",
-        backbone_spec=manifest["backbone"],
+        backbone_spec=manifest.backbone,
         backbone=backbone,
         networks=networks,
-        provenance=manifest["provenance"],
+        provenance=manifest.provenance,
         mask_threshold=1.5,
     )
     with pytest.raises(ValueError, match="mask_threshold must lie strictly between 0 and 1"):

@@ -443,7 +443,7 @@ def test_a_pipeline_assembles_on_the_imagenet_backbone_and_refuses_mixed_backbon
         )
     runs["transdecomp"] = DEFAULT_WEIGHTS_DIR
     out = assemble(runs, tmp_path / "weights", fp16=True)
-    assert read_manifest(out)["backbone"] == {"kind": "efficientnet-lite", "variant": "efficientnet-lite0"}
+    assert read_manifest(out).backbone == {"kind": "efficientnet-lite", "variant": "efficientnet-lite0"}
     pipeline = GhostPipeline.from_pretrained(out)
     layers = pipeline(np.random.default_rng(0).random((96, 128, 3), dtype=np.float32))
     assert layers.mask.shape == (96, 128) and np.isfinite(layers.normal).all() and np.isfinite(layers.composite).all()

@@ -67,9 +67,9 @@ def read_run_stage_info(run: Path, name: str) -> dict:
     if (run / MANIFEST).is_file():
         manifest = read_manifest(run)
         if name == "backbone":
-            return {"provenance": manifest["provenance"], "config": manifest["backbone"]}
-        provenance = manifest["provenance"].get("stages", {}).get(name, manifest["provenance"])
-        return {"provenance": provenance, "config": manifest["stages"][name]["config"]}
+            return {"provenance": manifest.provenance, "config": manifest.backbone}
+        provenance = manifest.provenance.get("stages", {}).get(name, manifest.provenance)
+        return {"provenance": provenance, "config": manifest.stages[name]["config"]}
     info_path = run / f"{name}.json"
     if not info_path.is_file():
         raise FileNotFoundError(f"{run} has no trained {name} ({info_path} is missing); train it first")
