@@ -10,6 +10,7 @@ depth, but not the raw depth; uploading a ground-truth depth map re-runs neither
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -24,7 +25,7 @@ from ghost.downstream import DepthModel, DepthPrediction, get_depth_model
 from ghost.evaluate import score_prediction
 from ghost.layers import GhostLayers
 from ghost.pipeline import GhostPipeline
-from ghost_viz.state import DepthResult, RunOptions, RunResult
+from ghost_viz.state import AlignChoice, DepthResult, RunOptions, RunResult
 
 log = logging.getLogger(__name__)
 
@@ -60,6 +61,33 @@ def cached(cache: dict, stage: str, key: tuple, make: Callable[[], Any]) -> tupl
 
 def _k_key(K: np.ndarray | None) -> tuple | None:
     return None if K is None else tuple(np.round(np.asarray(K, dtype=np.float64).ravel(), 6))
+
+
+def align_shown(
+    depths: dict[str, DepthResult], gt: np.ndarray | None, mask: np.ndarray, choice: AlignChoice, notes: list[str]
+) -> tuple[dict[str, DepthResult], str]:
+    """The shown depths aligned as ``choice`` says, fitted outside ``mask`` (the glass, where the two
+    inputs differ): each to the ground truth ``gt`` when there is one, else GHOST's to the raw's.
+    ``ghost eval``'s fit (``geometry.align_depth``). Returns the depths and what they were aligned to."""
+    if choice == "none":
+        return depths, "none"
+    mode = "scale" if choice == "scale" else "scale_shift"
+    targets = {"raw": gt, "ghost": gt} if gt is not None else {"ghost": depths["raw"].depth}
+    out = dict(depths)
+    for name, target in targets.items():
+        shown = depths[name]
+        try:
+            aligned, s, t = geometry.align_depth(shown.depth, target, ~mask & (target > 0), mode=mode)
+        except ValueError as error:
+            notes.append(f"{name} depth not aligned: {error}")
+            return depths, "none"
+        out[name] = dataclasses.replace(
+            shown, depth=aligned.astype(np.float32), scale=s * shown.scale, shift=s * shown.shift + t
+        )
+    what = "the ground truth" if gt is not None else "the raw photo's depth (GHOST's only)"
+    alignment = f"{choice}, to {what}, fitted outside the mask"
+    notes.append(f"depth aligned ({alignment})")
+    return out, alignment
 
 
 class Engine:
@@ -191,10 +219,11 @@ class Engine:
         # --- alignment and metrics -------------------------------------------------------------
         start = time.perf_counter()
         depths = {"raw": self._shown(raw, sample.depth, notes), "ghost": self._shown(ghost, sample.depth, notes)}
+        region = sample.mask if sample.mask is not None else layers.mask
+        depths, alignment = align_shown(depths, sample.depth, region, options.align, notes)
         metrics, mask_name = None, "ground truth" if sample.mask is not None else "GHOST"
         if sample.depth is not None:
             tell(STAGE_LABELS["metrics"], timings)
-            region = sample.mask if sample.mask is not None else layers.mask
             truth = Sample(
                 name=sample.name, rgb=sample.rgb, mask=region, depth=sample.depth, normals=sample.normals, K=K
             )
@@ -217,6 +246,7 @@ class Engine:
             depths=depths,
             metrics=metrics,
             metrics_mask=mask_name,
+            alignment=alignment,
             timings=timings,
             recomputed=tuple(recomputed),
             notes=tuple(dict.fromkeys(notes)),

@@ -15,7 +15,7 @@ import viser
 
 from ghost.visualize import FIG1_CAPTIONS, colormap, layer_images
 from ghost_viz.scene import MAX_CLOUD_POINTS
-from ghost_viz.state import CLOUD_TITLES, CLOUDS, RunResult, ViewSettings
+from ghost_viz.state import ALIGN_CHOICES, CLOUD_TITLES, CLOUDS, RunResult, ViewSettings
 
 GUI_IMAGE_WIDTH = 320  # layer thumbnails are sent at this width; the figure export uses full size
 LAYER_KEYS = ("rgb", "mask", "alpha", "foreground", "normal", "confidence", "textured", "composite")
@@ -38,6 +38,7 @@ class InputPanel:
     load_frame: viser.GuiButtonHandle | None
     intrinsics: viser.GuiDropdownHandle
     fov: viser.GuiSliderHandle
+    align: viser.GuiDropdownHandle
     run: viser.GuiButtonHandle
     progress: viser.GuiProgressBarHandle
     status: viser.GuiMarkdownHandle
@@ -126,6 +127,13 @@ def make_panels(gui: viser.GuiApi, *, frames: list[str], view: ViewSettings, fov
             hint="auto: the frame's K, else the depth model's, else the FOV slider",
         )
         fov = gui.add_slider("Horizontal FOV (°)", min=20.0, max=120.0, step=1.0, initial_value=fov_deg)
+        align = gui.add_dropdown(
+            "Align depth",
+            ALIGN_CHOICES,
+            initial_value="none",
+            hint="fitted outside the glass mask: both to the ground-truth depth when there is one, "
+            "else GHOST's to the raw photo's; the clouds, depth maps and metrics follow",
+        )
         run = gui.add_button("Run", icon=viser.Icon.PLAYER_PLAY)
         progress = gui.add_progress_bar(0.0, animated=False)
         status = gui.add_markdown("")
@@ -184,7 +192,7 @@ def make_panels(gui: viser.GuiApi, *, frames: list[str], view: ViewSettings, fov
         recording = gui.add_button("Session recording (.rrd)", icon=viser.Icon.MOVIE)
     return Panels(
         input=InputPanel(
-            photo, mask, depth, intrinsics_file, frame, load_frame, intrinsics, fov, run, progress, status
+            photo, mask, depth, intrinsics_file, frame, load_frame, intrinsics, fov, align, run, progress, status
         ),
         layers=LayerPanel(images, scale),
         view=ViewPanel(
@@ -249,7 +257,8 @@ def metrics_markdown(result: RunResult) -> str:
     if not result.metrics:
         return "No ground truth for this frame: upload a depth map (and a mask) to see metrics."
     lines = [
-        f"Inside the {result.metrics_mask} mask. Depth model: raw photo vs GHOST image.",
+        f"Inside the {result.metrics_mask} mask. Depth model: raw photo vs GHOST image. "
+        f"Depth alignment: {result.alignment}.",
         "",
         "| metric | raw | GHOST |",
         "|---|---|---|",

@@ -17,6 +17,10 @@ from ghost.data import Sample
 from ghost.layers import GhostLayers
 
 IntrinsicsMode = Literal["auto", "frame", "model", "fov"]
+# Depth alignment shown in the app: fitted outside the glass mask, to the ground truth where there is
+# some, else GHOST's depth to the raw photo's (so that only the glass region differs).
+AlignChoice = Literal["none", "scale", "scale and shift"]
+ALIGN_CHOICES: tuple[AlignChoice, ...] = ("none", "scale", "scale and shift")
 ColorBy = Literal["RGB", "depth error", "mask"]
 CLOUDS = ("raw", "ghost", "gt")
 CLOUD_TITLES = {"raw": "raw photo", "ghost": "GHOST image", "gt": "ground truth"}
@@ -32,6 +36,7 @@ class RunOptions:
     drop_dafnet: bool = False  # normals = 0
     intrinsics: IntrinsicsMode = "auto"
     fov_deg: float = 60.0  # horizontal, used when no other source of K is chosen
+    align: AlignChoice = "none"  # see ALIGN_CHOICES
 
     def skip(self) -> tuple[str, ...]:
         return tuple(s for s, on in (("transdecomp", self.drop_transdecomp), ("dafnet", self.drop_dafnet)) if on)
@@ -64,6 +69,7 @@ class RunResult:
     timings: dict[str, float]  # stage -> seconds, in the order they ran
     recomputed: tuple[str, ...]  # the stages that ran (the rest came from the cache)
     notes: tuple[str, ...] = ()
+    alignment: str = "none"  # what the shown depths (and so the clouds and metrics) were aligned to
 
     @property
     def gt_depth(self) -> np.ndarray | None:

@@ -134,6 +134,7 @@ class Tab:
         for handle in (
             p.input.intrinsics,
             p.input.fov,
+            p.input.align,
             p.debug.gt_mask,
             p.debug.gt_normals,
             p.debug.drop_transdecomp,
@@ -247,7 +248,7 @@ class Tab:
         options = RunOptions(
             gt_mask=p.debug.gt_mask.value, gt_normals=p.debug.gt_normals.value,
             drop_transdecomp=p.debug.drop_transdecomp.value, drop_dafnet=p.debug.drop_dafnet.value,
-            intrinsics=p.input.intrinsics.value, fov_deg=float(p.input.fov.value),
+            intrinsics=p.input.intrinsics.value, fov_deg=float(p.input.fov.value), align=p.input.align.value,
         )  # fmt: skip
         with self.state.lock:
             changed = options != self.state.options

@@ -271,3 +271,34 @@ def test_the_app_and_ghost_eval_score_a_frame_alike():
     for row in ("raw", "ghost"):
         assert app[row]["normal_mean"] == pytest.approx(table[row][0]["normal_mean"], abs=1e-6), row
         assert app[row]["rmse"] == pytest.approx(table[row][0]["rmse"], abs=1e-6), row
+
+
+def test_align_depth_fits_both_to_the_ground_truth_outside_the_mask_or_ghost_to_raw(pipeline):
+    """ "Align depth": with ground truth, raw and GHOST are each scaled to it outside the mask, and the
+    metrics are those of the aligned depths; without, GHOST's depth is scaled to the raw's there."""
+
+    class TooNear(CountingDepth):  # metric, but 2x too near (mono-lite on a far table)
+        def predict(self, rgb, *, K=None, key=None):
+            p = super().predict(rgb, K=K, key=key)
+            scale = 0.5 if key.endswith("raw") else 0.4
+            return DepthPrediction(depth=p.depth * scale, K=p.K, confidence=p.confidence, metric=True)
+
+    engine = Engine(pipeline, TooNear())
+    sample = _sample(truth=True)
+    plain = engine.compute(sample, RunOptions(), {}, index=1)
+    fitted = engine.compute(sample, RunOptions(align="scale"), {}, index=2)
+    outside = ~sample.mask & ~fitted.layers.mask  # the stub also repaints its own mask
+    for name, scale in (("raw", 2.0), ("ghost", 2.5)):
+        shown = fitted.depths[name]
+        assert math.isclose(shown.scale, scale, rel_tol=0.05), (name, shown.scale)
+        ratio = np.median(shown.depth[outside] / sample.depth[outside])
+        assert math.isclose(ratio, 1.0, rel_tol=0.03), (name, ratio)
+    assert fitted.metrics["raw"]["rmse"] < 0.5 * plain.metrics["raw"]["rmse"]
+    assert "to the ground truth" in fitted.alignment and plain.alignment == "none"
+    assert any("depth aligned" in note for note in fitted.notes)
+
+    alone = engine.compute(_sample(truth=False), RunOptions(align="scale and shift"), {}, index=3)
+    raw, ghost = alone.depths["raw"], alone.depths["ghost"]
+    assert raw.scale == 1.0 and "raw photo" in alone.alignment and alone.metrics is None
+    away = ~alone.layers.mask
+    np.testing.assert_allclose(np.median(ghost.depth[away]), np.median(raw.depth[away]), rtol=0.02)

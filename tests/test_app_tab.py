@@ -88,7 +88,14 @@ def test_ground_truth_uploads_add_metrics_without_rerunning_the_models(tab):
     result = tab.state.result
     assert result.metrics is not None and result.recomputed == ()
     assert "gt" in tab.clouds and p.layers.images["error_ghost"].visible
-    assert "RMSE" in p.metrics.content
+    assert "RMSE" in p.metrics.content and "Depth alignment: none" in p.metrics.content
+    p.input.align.value = "scale"  # re-scores from the cache: no model runs again
+    aligned = tab.state.result
+    assert aligned.recomputed == () and aligned.alignment.startswith("scale, to the ground truth")
+    assert "Depth alignment: scale, to the ground truth" in p.metrics.content
+    outside = ~aligned.sample.mask
+    assert np.median(aligned.depths["raw"].depth[outside]) == pytest.approx(0.8, rel=0.02)
+    p.input.align.value = "none"
     _upload(
         tab,
         p.input.intrinsics_file,
