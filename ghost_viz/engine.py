@@ -90,6 +90,23 @@ def align_shown(
     return out, alignment
 
 
+@dataclasses.dataclass
+class _Run:
+    """What one ``Engine.compute`` call gathers as its steps run."""
+
+    cache: dict
+    tell: Progress
+    notes: list[str] = dataclasses.field(default_factory=list)
+    timings: dict[str, float] = dataclasses.field(default_factory=dict)
+    recomputed: list[str] = dataclasses.field(default_factory=list)
+
+    def cached(self, stage: str, key: tuple, make: Callable[[], Any]) -> Any:
+        value, fresh = cached(self.cache, stage, key, make)
+        if fresh:
+            self.recomputed.append(stage)
+        return value
+
+
 class Engine:
     """The models one server shares: a GhostPipeline and a DepthModel (not thread-safe: use the queue)."""
 
@@ -123,120 +140,17 @@ class Engine:
         progress: Progress | None = None,
     ) -> RunResult:
         """One run (see the module docstring); ``progress(stage label, timings so far)`` before each stage."""
-        notes: list[str] = []
-        timings: dict[str, float] = {}
-        recomputed: list[str] = []
-        tell = progress or (lambda label, done: None)
-        h, w = sample.size
-
-        # --- GHOST: which stages the switches replace by ground truth --------------------------
-        mask = sample.mask if options.gt_mask else None
-        if options.gt_mask and mask is None:
-            notes.append("no ground-truth mask: TransDINO ran")
-        normals = None
-        if options.gt_normals:
-            if sample.normals is not None:
-                normals = sample.normals
-            elif sample.depth is not None and sample.K is not None:
-                baseline = geometry.normal_baseline(h, w)
-                normals, _ = cached(
-                    cache,
-                    "gt_normals",
-                    (sample.depth, _k_key(sample.K)),
-                    lambda: geometry.normals_from_depth(sample.depth, sample.K, baseline=baseline),
-                )
-                notes.append("ground-truth normals taken from the ground-truth depth")
-            else:
-                notes.append("no ground-truth normals: DAF-Net ran")
-        skip = options.skip()
-        if normals is not None and "dafnet" in skip:
-            skip = tuple(s for s in skip if s != "dafnet")
-            notes.append("DAF-Net given ground truth, so 'drop DAF-Net' is ignored")
-
-        tell("GHOST pipeline", timings)
-
-        def run_ghost():
-            # The pipeline names each network as it starts ("Running: DAF-Net", not one long
-            # "GHOST pipeline") and re-runs only the stages a switch changes.
-            def on_stage(name: str) -> None:
-                tell(STAGE_LABELS.get(name, name), timings)
-
-            return self.pipeline(sample.rgb, mask=mask, normals=normals, skip=skip, on_stage=on_stage)
-
-        layers, fresh = cached(cache, "ghost", (sample.rgb, mask, normals, skip), run_ghost)
-        if fresh:
-            recomputed.append("ghost")
-            timings.update(layers.timings)
-        if not layers.trained:
-            notes.append("GHOST weights are untrained (random initialisation): its layers are meaningless")
-
-        # --- intrinsics and the raw depth ------------------------------------------------------
-        K_fov = geometry.intrinsics_from_fov(w, h, math.radians(options.fov_deg))
-        raw_key = f"{sample.name}/raw"
-        K, source, raw = None, "", None
-        if options.intrinsics in ("auto", "frame") and sample.K is not None:
-            K, source = np.asarray(sample.K, dtype=np.float64), "frame"
-        elif options.intrinsics == "frame":
-            notes.append("this frame has no intrinsics: asking the depth model, else the FOV slider")
-        if options.intrinsics == "fov":
-            K, source = K_fov, "fov"
-        tell(STAGE_LABELS["depth_raw"], timings)
-        start = time.perf_counter()
-        if K is None and (options.intrinsics == "model" or self.model_predicts_K is not False):
-            raw, fresh = cached(
-                cache, "depth_raw", (sample.rgb, None), lambda: self._predict(sample.rgb, None, raw_key)
-            )
-            recomputed += ["depth_raw"] if fresh else []
-            self.model_predicts_K = raw.K is not None
-            if raw.K is not None:
-                K, source = np.asarray(raw.K, dtype=np.float64), "model"
-            else:
-                if options.intrinsics == "model":
-                    notes.append(f"{self.depth_name} does not predict intrinsics: using the FOV slider")
-                raw = None  # predicted without K; predict again with the K the clouds will use
-        if K is None:
-            K, source = K_fov, "fov"
-        if raw is None:
-            raw, fresh = cached(
-                cache, "depth_raw", (sample.rgb, _k_key(K)), lambda: self._predict(sample.rgb, K, raw_key)
-            )
-            recomputed += ["depth_raw"] if fresh else []
-        if "depth_raw" in recomputed:
-            timings["depth_raw"] = time.perf_counter() - start
-
-        tell(STAGE_LABELS["depth_ghost"], timings)
-        start = time.perf_counter()
-        ghost, fresh = cached(
-            cache,
-            "depth_ghost",
-            (layers, _k_key(K)),
-            lambda: self._predict(layers.composite, K, f"{sample.name}/ghost"),
-        )
-        if fresh:
-            recomputed.append("depth_ghost")
-            timings["depth_ghost"] = time.perf_counter() - start
-
-        # --- alignment and metrics -------------------------------------------------------------
-        start = time.perf_counter()
-        depths = {"raw": self._shown(raw, sample.depth, notes), "ghost": self._shown(ghost, sample.depth, notes)}
+        run = _Run(cache, progress or (lambda label, done: None))
+        layers = self._layers(sample, options, run)
+        K, source, raw = self._intrinsics_and_raw_depth(sample, options, run)
+        ghost = self._ghost_depth(sample, layers, K, run)
+        depths = {
+            "raw": self._shown(raw, sample.depth, run.notes),
+            "ghost": self._shown(ghost, sample.depth, run.notes),
+        }
         region = sample.mask if sample.mask is not None else layers.mask
-        depths, alignment = align_shown(depths, sample.depth, region, options.align, notes)
-        metrics, mask_name = None, "ground truth" if sample.mask is not None else "GHOST"
-        if sample.depth is not None:
-            tell(STAGE_LABELS["metrics"], timings)
-            truth = Sample(
-                name=sample.name, rgb=sample.rgb, mask=region, depth=sample.depth, normals=sample.normals, K=K
-            )
-            baseline = geometry.normal_baseline(h, w)
-            metrics = {}
-            for row, shown in depths.items():
-                values, _, _ = score_prediction(
-                    DepthPrediction(depth=shown.depth, metric=True), truth, align="none", normal_baseline=baseline
-                )
-                metrics[row] = values
-            if sample.mask is None:
-                notes.append("no ground-truth mask: metrics inside GHOST's mask")
-            timings["metrics"] = time.perf_counter() - start
+        depths, alignment = align_shown(depths, sample.depth, region, options.align, run.notes)
+        metrics = self._metrics(sample, region, K, depths, run)
         return RunResult(
             index=index,
             sample=sample,
@@ -245,12 +159,121 @@ class Engine:
             K_source=source,
             depths=depths,
             metrics=metrics,
-            metrics_mask=mask_name,
+            metrics_mask="ground truth" if sample.mask is not None else "GHOST",
+            timings=run.timings,
+            recomputed=tuple(run.recomputed),
+            notes=tuple(dict.fromkeys(run.notes)),
             alignment=alignment,
-            timings=timings,
-            recomputed=tuple(recomputed),
-            notes=tuple(dict.fromkeys(notes)),
         )
+
+    def _layers(self, sample: Sample, options: RunOptions, run: _Run) -> GhostLayers:
+        """The GHOST layers, with the stages the Debug switches replace by ground truth or drop."""
+        h, w = sample.size
+        mask = sample.mask if options.gt_mask else None
+        if options.gt_mask and mask is None:
+            run.notes.append("no ground-truth mask: TransDINO ran")
+        normals = None
+        if options.gt_normals:
+            if sample.normals is not None:
+                normals = sample.normals
+            elif sample.depth is not None and sample.K is not None:
+                baseline = geometry.normal_baseline(h, w)
+                normals, _ = cached(
+                    run.cache,
+                    "gt_normals",
+                    (sample.depth, _k_key(sample.K)),
+                    lambda: geometry.normals_from_depth(sample.depth, sample.K, baseline=baseline),
+                )
+                run.notes.append("ground-truth normals taken from the ground-truth depth")
+            else:
+                run.notes.append("no ground-truth normals: DAF-Net ran")
+        skip = options.skip()
+        if normals is not None and "dafnet" in skip:
+            skip = tuple(s for s in skip if s != "dafnet")
+            run.notes.append("DAF-Net given ground truth, so 'drop DAF-Net' is ignored")
+
+        run.tell("GHOST pipeline", run.timings)
+
+        def run_ghost():
+            # The pipeline names each network as it starts ("Running: DAF-Net", not one long
+            # "GHOST pipeline") and re-runs only the stages a switch changes.
+            def on_stage(name: str) -> None:
+                run.tell(STAGE_LABELS.get(name, name), run.timings)
+
+            return self.pipeline(sample.rgb, mask=mask, normals=normals, skip=skip, on_stage=on_stage)
+
+        layers, fresh = cached(run.cache, "ghost", (sample.rgb, mask, normals, skip), run_ghost)
+        if fresh:
+            run.recomputed.append("ghost")
+            run.timings.update(layers.timings)
+        if not layers.trained:
+            run.notes.append("GHOST weights are untrained (random initialisation): its layers are meaningless")
+        return layers
+
+    def _intrinsics_and_raw_depth(
+        self, sample: Sample, options: RunOptions, run: _Run
+    ) -> tuple[np.ndarray, str, DepthPrediction]:
+        """(K, where it came from, the raw photo's depth): the frame's K, else the depth model's (which
+        needs its prediction without K first), else the FOV slider's, as ``options.intrinsics`` says."""
+        h, w = sample.size
+        K_fov = geometry.intrinsics_from_fov(w, h, math.radians(options.fov_deg))
+        raw_key = f"{sample.name}/raw"
+        K, source, raw = None, "", None
+        if options.intrinsics in ("auto", "frame") and sample.K is not None:
+            K, source = np.asarray(sample.K, dtype=np.float64), "frame"
+        elif options.intrinsics == "frame":
+            run.notes.append("this frame has no intrinsics: asking the depth model, else the FOV slider")
+        if options.intrinsics == "fov":
+            K, source = K_fov, "fov"
+        run.tell(STAGE_LABELS["depth_raw"], run.timings)
+        start = time.perf_counter()
+        if K is None and (options.intrinsics == "model" or self.model_predicts_K is not False):
+            raw = run.cached("depth_raw", (sample.rgb, None), lambda: self._predict(sample.rgb, None, raw_key))
+            self.model_predicts_K = raw.K is not None
+            if raw.K is not None:
+                K, source = np.asarray(raw.K, dtype=np.float64), "model"
+            else:
+                if options.intrinsics == "model":
+                    run.notes.append(f"{self.depth_name} does not predict intrinsics: using the FOV slider")
+                raw = None  # predicted without K; predict again with the K the clouds will use
+        if K is None:
+            K, source = K_fov, "fov"
+        if raw is None:
+            raw = run.cached("depth_raw", (sample.rgb, _k_key(K)), lambda: self._predict(sample.rgb, K, raw_key))
+        if "depth_raw" in run.recomputed:
+            run.timings["depth_raw"] = time.perf_counter() - start
+        return K, source, raw
+
+    def _ghost_depth(self, sample: Sample, layers: GhostLayers, K: np.ndarray, run: _Run) -> DepthPrediction:
+        """The depth model on the GHOST composite, with the K of the raw photo's clouds."""
+        run.tell(STAGE_LABELS["depth_ghost"], run.timings)
+        start = time.perf_counter()
+        ghost = run.cached(
+            "depth_ghost", (layers, _k_key(K)), lambda: self._predict(layers.composite, K, f"{sample.name}/ghost")
+        )
+        if "depth_ghost" in run.recomputed:
+            run.timings["depth_ghost"] = time.perf_counter() - start
+        return ghost
+
+    @staticmethod
+    def _metrics(
+        sample: Sample, region: np.ndarray, K: np.ndarray, depths: dict[str, DepthResult], run: _Run
+    ) -> dict[str, dict[str, float]] | None:
+        """The paper's metrics of each shown depth inside ``region``, or None without ground-truth depth."""
+        if sample.depth is None:
+            return None
+        start = time.perf_counter()
+        run.tell(STAGE_LABELS["metrics"], run.timings)
+        truth = Sample(name=sample.name, rgb=sample.rgb, mask=region, depth=sample.depth, normals=sample.normals, K=K)
+        baseline = geometry.normal_baseline(*sample.size)
+        metrics = {}
+        for row, shown in depths.items():
+            prediction = DepthPrediction(depth=shown.depth, metric=True)
+            metrics[row], _, _ = score_prediction(prediction, truth, align="none", normal_baseline=baseline)
+        if sample.mask is None:
+            run.notes.append("no ground-truth mask: metrics inside GHOST's mask")
+        run.timings["metrics"] = time.perf_counter() - start
+        return metrics
 
     @staticmethod
     def _shown(prediction: DepthPrediction, gt: np.ndarray | None, notes: list[str]) -> DepthResult:
