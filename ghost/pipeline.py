@@ -18,11 +18,13 @@ or DAF-Net (normals = 0). Stages that did not run have confidence 0, which means
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Collection, Iterator
 from contextlib import contextmanager, nullcontext
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -79,6 +81,72 @@ def _unit(normals: torch.Tensor) -> torch.Tensor:
     return normals.float() / norm.clamp_min(1e-12)
 
 
+@dataclass
+class StageLog:
+    """What one pipeline call records: each stage's seconds and the stages taken from the cache."""
+
+    on_stage: Callable[[str], None] | None = None  # called with a stage's name just before it runs
+    timings: dict[str, float] = field(default_factory=dict)
+    reused: list[str] = field(default_factory=list)
+
+
+class StageCache:
+    """The outputs of each stage's last ``CACHED_RUNS`` runs, by the key of their inputs.
+
+    The networks are deterministic in eval mode, so equal inputs give equal outputs.
+    """
+
+    def __init__(self, runs: int = CACHED_RUNS) -> None:
+        self.runs = runs
+        self._stages: dict[str, OrderedDict] = {}  # stage -> {key: outputs}, least recent first
+
+    def clear(self) -> None:
+        self._stages.clear()
+
+    def get(self, name: str, key: tuple, run: Callable[[], object], *, log: StageLog):
+        """Stage ``name``'s outputs for ``key``: the cached ones, else ``run()``'s (timed, then cached)."""
+        cache = self._stages.setdefault(name, OrderedDict())
+        if key in cache:
+            cache.move_to_end(key)
+            log.reused.append(name)
+            return cache[key]
+        if log.on_stage is not None:
+            log.on_stage(name)
+        start = time.perf_counter()
+        outputs = run()
+        log.timings[name] = time.perf_counter() - start
+        cache[key] = outputs
+        if len(cache) > self.runs:
+            cache.popitem(last=False)
+        return outputs
+
+
+@dataclass
+class ModelSizeLayers:
+    """The stages' outputs at the model size, (1, C, h, w) tensors, before they go back to the photo's."""
+
+    mask_prob: torch.Tensor | None  # TransDINO's probability at its mask size; None when the mask was given
+    mask: torch.Tensor  # binary
+    alpha: torch.Tensor
+    foreground: torch.Tensor
+    normal: torch.Tensor
+    kappa: torch.Tensor
+    textured: torch.Tensor
+    overrides: dict[str, Override]
+
+
+def _check_inputs(rgb: np.ndarray, mask, normals, skip: Collection[str]) -> None:
+    if rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f"rgb must be (H, W, 3), got shape {rgb.shape}")
+    size = rgb.shape[:2]
+    for name, given in (("mask", mask), ("normals", normals)):
+        if given is not None and tuple(np.shape(given)[:2]) != size:
+            raise ValueError(f"{name} has size {np.shape(given)[:2]}, the image is {size}: they must match")
+    unknown = set(skip) - SKIPPABLE
+    if unknown:
+        raise ValueError(f"cannot skip {sorted(unknown)}; skippable stages are {sorted(SKIPPABLE)}")
+
+
 class GhostPipeline:
     """The four GHOST stages behind one call: ``pipeline(rgb) -> GhostLayers``.
 
@@ -122,9 +190,7 @@ class GhostPipeline:
             raise ValueError(f"mask_size must be (H, W) with positive sides, got {mask_size}")
         self.trained = trained
         self.manifest = manifest
-        # stage name -> {key of the stage's inputs: its model-resolution outputs}, least recent first.
-        # The networks are deterministic in eval mode, so equal inputs give equal outputs.
-        self._cache: dict[str, OrderedDict] = {}
+        self._cache = StageCache()
 
     @classmethod
     def from_pretrained(
@@ -216,112 +282,96 @@ class GhostPipeline:
             on_stage: called with a stage's name just before it runs (for progress reports).
         """
         rgb = to_unit_float(rgb, "rgb")
-        if rgb.ndim != 3 or rgb.shape[2] != 3:
-            raise ValueError(f"rgb must be (H, W, 3), got shape {rgb.shape}")
+        _check_inputs(rgb, mask, normals, skip)
         size = rgb.shape[:2]
-        for name, given in (("mask", mask), ("normals", normals)):
-            if given is not None and tuple(np.shape(given)[:2]) != size:
-                raise ValueError(f"{name} has size {np.shape(given)[:2]}, the image is {size}: they must match")
-        unknown = set(skip) - SKIPPABLE
-        if unknown:
-            raise ValueError(f"cannot skip {sorted(unknown)}; skippable stages are {sorted(SKIPPABLE)}")
+        log = StageLog(on_stage)
+        rgb_full = _to_tensor(rgb)
+        with self._precision():
+            small = self._run_stages(rgb, rgb_full, mask, normals, skip, log)
 
-        timings: dict[str, float] = {}
-        overrides: dict[str, Override] = {}
-        reused: list[str] = []
+        # Back to the photo's size: the mask and the given normals at their own resolution.
+        if mask is None:
+            full_prob = _resize(small.mask_prob, size)
+            full_mask = full_prob > self.mask_threshold
+        else:
+            full_mask = _to_tensor(np.asarray(mask, dtype=bool).astype(np.float32)) > 0.5
+            full_prob = full_mask.float()
+        inside = full_mask.float()
+        normal_full = _to_tensor(normals) if normals is not None else _unit(_resize(small.normal.float(), size))
+        textured = _resize(small.textured.float(), size).clamp(0, 1)
+        composite = torch.where(full_mask, textured, rgb_full)
+        return GhostLayers(
+            rgb=rgb,
+            mask_prob=_to_numpy(full_prob),
+            mask=_to_numpy(full_mask.float()) > 0.5,
+            alpha=_to_numpy(_resize(small.alpha.float(), size).clamp(0, 1) * inside),
+            foreground=_to_numpy(_resize(small.foreground.float(), size).clamp(0, 1) * inside),
+            normal=_to_numpy(normal_full * inside),
+            confidence=_to_numpy(_resize(small.kappa.float(), size).clamp(min=0) * inside),
+            textured=_to_numpy(textured),
+            composite=_to_numpy(composite),
+            input_size=(int(size[0]), int(size[1])),
+            model_size=(int(self.model_size[0]), int(self.model_size[1])),
+            timings=log.timings,
+            overrides=small.overrides,
+            reused=tuple(log.reused),
+            trained=self.trained,
+        )
 
-        def stage(name: str, key: tuple, run: Callable[[], object]):
-            cache = self._cache.setdefault(name, OrderedDict())
-            if key in cache:
-                cache.move_to_end(key)
-                reused.append(name)
-                return cache[key]
-            if on_stage is not None:
-                on_stage(name)
-            start = time.perf_counter()
-            outputs = run()
-            timings[name] = time.perf_counter() - start
-            cache[key] = outputs
-            if len(cache) > CACHED_RUNS:
-                cache.popitem(last=False)
-            return outputs
-
+    def _run_stages(
+        self,
+        rgb: np.ndarray,
+        rgb_full: torch.Tensor,
+        mask: np.ndarray | None,
+        normals: np.ndarray | None,
+        skip: Collection[str],
+        log: StageLog,
+    ) -> ModelSizeLayers:
+        """The backbone and the four stages at the model size, each reused from the stage cache when
+        its inputs are those of a recent run. Call it under the pipeline's precision."""
         # Each key names everything the stage's outputs depend on, upstream choices included (the
         # precision is fixed per pipeline, and so is every cache).
         image_key = (_digest(rgb), self.model_size)
         mask_key = (*image_key, _digest(None if mask is None else np.asarray(mask, dtype=bool)))
         decomp_key = (*mask_key, "transdecomp" in skip)
         normal_key = (*decomp_key, "dafnet" in skip, _digest(None if normals is None else np.asarray(normals)))
+        stage = functools.partial(self._cache.get, log=log)
+        overrides: dict[str, Override] = {}
 
-        rgb_full = _to_tensor(rgb)
-        with self._precision():
-            image = _resize(rgb_full, self.model_size).clamp(0, 1)
-            features = stage("backbone", image_key, lambda: self.backbone(image))
+        image = _resize(rgb_full, self.model_size).clamp(0, 1)
+        features = stage("backbone", image_key, lambda: self.backbone(image))
+        prob = None
+        if mask is None:
+            prob = stage("transdino", image_key, lambda: self.segment(rgb_full, image, features))
+            mask_small = (_resize(prob, self.model_size) > self.mask_threshold).float()
+        else:
+            overrides["transdino"] = "given"
+            given = _to_tensor(np.asarray(mask, dtype=bool).astype(np.float32)) > 0.5
+            mask_small = (_resize(given.float(), self.model_size) > 0.5).float()
 
-            if mask is None:
-                prob = stage("transdino", image_key, lambda: self.segment(rgb_full, image, features))
-                full_prob = _resize(prob, size)
-                full_mask = full_prob > self.mask_threshold
-                mask_small = (_resize(prob, self.model_size) > self.mask_threshold).float()
-            else:
-                overrides["transdino"] = "given"
-                full_mask = _to_tensor(np.asarray(mask, dtype=bool).astype(np.float32)) > 0.5
-                full_prob = full_mask.float()
-                mask_small = (_resize(full_mask.float(), self.model_size) > 0.5).float()
-
-            if "transdecomp" in skip:
-                overrides["transdecomp"] = "skipped"
-                alpha_small = foreground_small = torch.zeros_like(mask_small)
-            else:
-                alpha_small, foreground_small = stage(
-                    "transdecomp", decomp_key, lambda: self.networks["transdecomp"](image, mask_small)
-                )
-
-            if normals is not None:
-                overrides["dafnet"] = "given"
-                normal_full = _to_tensor(normals)
-                normal_small = _unit(_resize(normal_full, self.model_size))
-                kappa_small = torch.zeros_like(mask_small)
-            elif "dafnet" in skip:
-                overrides["dafnet"] = "skipped"
-                normal_full = None
-                normal_small = torch.zeros_like(image)
-                kappa_small = torch.zeros_like(mask_small)
-            else:
-                normal_small, kappa_small = stage(
-                    "dafnet",
-                    decomp_key,
-                    lambda: self.networks["dafnet"](image, mask_small, alpha_small, foreground_small, features),
-                )
-                normal_full = None
-
-            textured_small = stage(
-                "geosemtransnet",
-                normal_key,
-                lambda: self.networks["geosemtransnet"](
-                    image, foreground_small, alpha_small, normal_small, mask_small, features
-                ),
+        if "transdecomp" in skip:
+            overrides["transdecomp"] = "skipped"
+            alpha = foreground = torch.zeros_like(mask_small)
+        else:
+            alpha, foreground = stage(
+                "transdecomp", decomp_key, lambda: self.networks["transdecomp"](image, mask_small)
             )
 
-        inside = full_mask.float()
-        if normal_full is None:
-            normal_full = _unit(_resize(normal_small.float(), size))
-        textured = _resize(textured_small.float(), size).clamp(0, 1)
-        composite = torch.where(full_mask, textured, rgb_full)
-        return GhostLayers(
-            rgb=rgb,
-            mask_prob=_to_numpy(full_prob),
-            mask=_to_numpy(full_mask.float()) > 0.5,
-            alpha=_to_numpy(_resize(alpha_small.float(), size).clamp(0, 1) * inside),
-            foreground=_to_numpy(_resize(foreground_small.float(), size).clamp(0, 1) * inside),
-            normal=_to_numpy(normal_full * inside),
-            confidence=_to_numpy(_resize(kappa_small.float(), size).clamp(min=0) * inside),
-            textured=_to_numpy(textured),
-            composite=_to_numpy(composite),
-            input_size=(int(size[0]), int(size[1])),
-            model_size=(int(self.model_size[0]), int(self.model_size[1])),
-            timings=timings,
-            overrides=overrides,
-            reused=tuple(reused),
-            trained=self.trained,
+        if normals is not None:
+            overrides["dafnet"] = "given"
+            normal = _unit(_resize(_to_tensor(normals), self.model_size))
+            kappa = torch.zeros_like(mask_small)
+        elif "dafnet" in skip:
+            overrides["dafnet"] = "skipped"
+            normal, kappa = torch.zeros_like(image), torch.zeros_like(mask_small)
+        else:
+            normal, kappa = stage(
+                "dafnet", decomp_key, lambda: self.networks["dafnet"](image, mask_small, alpha, foreground, features)
+            )
+
+        textured = stage(
+            "geosemtransnet",
+            normal_key,
+            lambda: self.networks["geosemtransnet"](image, foreground, alpha, normal, mask_small, features),
         )
+        return ModelSizeLayers(prob, mask_small, alpha, foreground, normal, kappa, textured, overrides)
