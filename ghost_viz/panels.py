@@ -97,46 +97,10 @@ def _blank() -> np.ndarray:
 
 
 def make_panels(gui: viser.GuiApi, *, frames: list[str], view: ViewSettings, fov_deg: float) -> Panels:
-    """Build one tab's GUI in ``gui`` (a ``client.gui``)."""
+    """Build one tab's GUI in ``gui`` (a ``client.gui``): one tab of the tab group per panel."""
     tabs = gui.add_tab_group()
     with tabs.add_tab("Input", viser.Icon.PHOTO):
-        photo = gui.add_upload_button(
-            "Upload photo",
-            icon=viser.Icon.UPLOAD,
-            mime_type=PHOTO_MIME,
-            hint="PNG, JPEG, WEBP or EXR; runs GHOST at once",
-        )
-        with gui.add_folder("Ground truth (optional)", expand_by_default=False):
-            mask = gui.add_upload_button("Upload mask", mime_type=PHOTO_MIME, hint="non-zero = transparent object")
-            depth = gui.add_upload_button(
-                "Upload depth", mime_type=".npy,.exr,.png", hint=".npy / EXR in metres, 16-bit PNG in millimetres"
-            )
-            intrinsics_file = gui.add_upload_button(
-                "Upload intrinsics",
-                mime_type=".json,.yaml,.yml,.txt",
-                hint="fx, fy, cx, cy (+ xres, yres) as JSON/YAML, or 4 / 9 numbers",
-            )
-        frame = load_frame = None
-        if frames:
-            frame = gui.add_dropdown("Dataset frame", tuple(frames), initial_value=frames[0])
-            load_frame = gui.add_button("Load frame", icon=viser.Icon.DATABASE)
-        intrinsics = gui.add_dropdown(
-            "Intrinsics",
-            INTRINSICS_CHOICES,
-            initial_value="auto",
-            hint="auto: the frame's K, else the depth model's, else the FOV slider",
-        )
-        fov = gui.add_slider("Horizontal FOV (°)", min=20.0, max=120.0, step=1.0, initial_value=fov_deg)
-        align = gui.add_dropdown(
-            "Align depth",
-            ALIGN_CHOICES,
-            initial_value="none",
-            hint="fitted outside the glass mask: both to the ground-truth depth when there is one, "
-            "else GHOST's to the raw photo's; the clouds, depth maps and metrics follow",
-        )
-        run = gui.add_button("Run", icon=viser.Icon.PLAYER_PLAY)
-        progress = gui.add_progress_bar(0.0, animated=False)
-        status = gui.add_markdown("")
+        inputs = _input_panel(gui, frames, fov_deg)
     with tabs.add_tab("Layers", viser.Icon.STACK_2):
         scale = gui.add_markdown("")
         images = {
@@ -144,64 +108,110 @@ def make_panels(gui: viser.GuiApi, *, frames: list[str], view: ViewSettings, fov
             for key in LAYER_KEYS + DEPTH_KEYS
         }
     with tabs.add_tab("3D", viser.Icon.CUBE):
-        point_size = gui.add_slider(
-            "Point size (mm)", min=0.5, max=20.0, step=0.5, initial_value=view.point_size * 1000
-        )
-        color_by = gui.add_dropdown("Colour by", ("RGB", "depth error", "mask"), initial_value=view.color_by)
-        mask_only = gui.add_checkbox("Mask only", view.mask_only)
-        min_confidence = gui.add_slider(
-            "Drop least confident (%)", min=0.0, max=95.0, step=5.0, initial_value=view.min_confidence
-        )
-        spacing = gui.add_slider("Distance between clouds (m)", min=0.0, max=3.0, step=0.05, initial_value=view.spacing)
-        shown_points = gui.add_slider(
-            "Points shown per cloud (k)",
-            min=10,
-            max=MAX_CLOUD_POINTS // 1000,
-            step=10,
-            initial_value=view.shown_points // 1000,
-            hint="What the browser draws; exports keep every pixel",
-        )
-        show = {name: gui.add_checkbox(f"Show {CLOUD_TITLES[name]}", view.show[name]) for name in CLOUDS}
-        frustums = gui.add_checkbox("Camera frustums", view.frustums)
-        reset_view = gui.add_button("Reset view", icon=viser.Icon.FOCUS_CENTERED)
-        note = gui.add_markdown("")
+        view_panel = _view_panel(gui, view)
     with tabs.add_tab("Debug", viser.Icon.BUG):
         gui.add_markdown(
             "Replace a stage by ground truth or drop it (the paper's Tables 5-6); only what changed runs again."
         )
-        gt_mask = gui.add_checkbox("GT mask for TransDINO", False, hint="replace TransDINO's mask by the ground truth")
-        gt_normals = gui.add_checkbox(
-            "GT normals for DAF-Net", False, hint="replace DAF-Net's normals by the ground truth"
+        debug = DebugPanel(
+            gt_mask=gui.add_checkbox(
+                "GT mask for TransDINO", False, hint="replace TransDINO's mask by the ground truth"
+            ),
+            gt_normals=gui.add_checkbox(
+                "GT normals for DAF-Net", False, hint="replace DAF-Net's normals by the ground truth"
+            ),
+            drop_transdecomp=gui.add_checkbox("Drop TransDecomp", False),
+            drop_dafnet=gui.add_checkbox("Drop DAF-Net", False),
+            summary=gui.add_markdown(""),
         )
-        drop_transdecomp = gui.add_checkbox("Drop TransDecomp", False)
-        drop_dafnet = gui.add_checkbox("Drop DAF-Net", False)
-        summary = gui.add_markdown("")
     with tabs.add_tab("Metrics", viser.Icon.CHART_BAR):
         metrics = gui.add_markdown("No run yet.")
     with tabs.add_tab("Export", viser.Icon.DOWNLOAD):
-        figure = gui.add_button(
-            "Figure (PNG)",
-            icon=viser.Icon.PHOTO,
-            hint="the layer strip plus renders of the clouds from the current view",
-        )
-        cloud_format = gui.add_dropdown("Point-cloud format", ("ply", "glb"), initial_value="ply")
-        clouds = {
-            name: gui.add_button(f"Cloud: {CLOUD_TITLES[name]}", icon=viser.Icon.CLOUD_DOWNLOAD) for name in CLOUDS
-        }
-        layers = gui.add_button("Layers (NPZ)", icon=viser.Icon.FILE_ZIP)
-        recording = gui.add_button("Session recording (.rrd)", icon=viser.Icon.MOVIE)
+        export = _export_panel(gui)
     return Panels(
-        input=InputPanel(
-            photo, mask, depth, intrinsics_file, frame, load_frame, intrinsics, fov, align, run, progress, status
-        ),
-        layers=LayerPanel(images, scale),
-        view=ViewPanel(
-            point_size, color_by, mask_only, min_confidence, spacing, shown_points, show, frustums, reset_view, note
-        ),
-        debug=DebugPanel(gt_mask, gt_normals, drop_transdecomp, drop_dafnet, summary),
-        metrics=metrics,
-        export=ExportPanel(figure, cloud_format, clouds, layers, recording),
+        input=inputs, layers=LayerPanel(images, scale), view=view_panel, debug=debug, metrics=metrics, export=export
     )
+
+
+def _input_panel(gui: viser.GuiApi, frames: list[str], fov_deg: float) -> InputPanel:
+    photo = gui.add_upload_button(
+        "Upload photo",
+        icon=viser.Icon.UPLOAD,
+        mime_type=PHOTO_MIME,
+        hint="PNG, JPEG, WEBP or EXR; runs GHOST at once",
+    )
+    with gui.add_folder("Ground truth (optional)", expand_by_default=False):
+        mask = gui.add_upload_button("Upload mask", mime_type=PHOTO_MIME, hint="non-zero = transparent object")
+        depth = gui.add_upload_button(
+            "Upload depth", mime_type=".npy,.exr,.png", hint=".npy / EXR in metres, 16-bit PNG in millimetres"
+        )
+        intrinsics_file = gui.add_upload_button(
+            "Upload intrinsics",
+            mime_type=".json,.yaml,.yml,.txt",
+            hint="fx, fy, cx, cy (+ xres, yres) as JSON/YAML, or 4 / 9 numbers",
+        )
+    frame = load_frame = None
+    if frames:
+        frame = gui.add_dropdown("Dataset frame", tuple(frames), initial_value=frames[0])
+        load_frame = gui.add_button("Load frame", icon=viser.Icon.DATABASE)
+    intrinsics = gui.add_dropdown(
+        "Intrinsics",
+        INTRINSICS_CHOICES,
+        initial_value="auto",
+        hint="auto: the frame's K, else the depth model's, else the FOV slider",
+    )
+    fov = gui.add_slider("Horizontal FOV (°)", min=20.0, max=120.0, step=1.0, initial_value=fov_deg)
+    align = gui.add_dropdown(
+        "Align depth",
+        ALIGN_CHOICES,
+        initial_value="none",
+        hint="fitted outside the glass mask: both to the ground-truth depth when there is one, "
+        "else GHOST's to the raw photo's; the clouds, depth maps and metrics follow",
+    )
+    run = gui.add_button("Run", icon=viser.Icon.PLAYER_PLAY)
+    progress = gui.add_progress_bar(0.0, animated=False)
+    status = gui.add_markdown("")
+    return InputPanel(
+        photo, mask, depth, intrinsics_file, frame, load_frame, intrinsics, fov, align, run, progress, status
+    )
+
+
+def _view_panel(gui: viser.GuiApi, view: ViewSettings) -> ViewPanel:
+    point_size = gui.add_slider("Point size (mm)", min=0.5, max=20.0, step=0.5, initial_value=view.point_size * 1000)
+    color_by = gui.add_dropdown("Colour by", ("RGB", "depth error", "mask"), initial_value=view.color_by)
+    mask_only = gui.add_checkbox("Mask only", view.mask_only)
+    min_confidence = gui.add_slider(
+        "Drop least confident (%)", min=0.0, max=95.0, step=5.0, initial_value=view.min_confidence
+    )
+    spacing = gui.add_slider("Distance between clouds (m)", min=0.0, max=3.0, step=0.05, initial_value=view.spacing)
+    shown_points = gui.add_slider(
+        "Points shown per cloud (k)",
+        min=10,
+        max=MAX_CLOUD_POINTS // 1000,
+        step=10,
+        initial_value=view.shown_points // 1000,
+        hint="What the browser draws; exports keep every pixel",
+    )
+    show = {name: gui.add_checkbox(f"Show {CLOUD_TITLES[name]}", view.show[name]) for name in CLOUDS}
+    frustums = gui.add_checkbox("Camera frustums", view.frustums)
+    reset_view = gui.add_button("Reset view", icon=viser.Icon.FOCUS_CENTERED)
+    note = gui.add_markdown("")
+    return ViewPanel(
+        point_size, color_by, mask_only, min_confidence, spacing, shown_points, show, frustums, reset_view, note
+    )
+
+
+def _export_panel(gui: viser.GuiApi) -> ExportPanel:
+    figure = gui.add_button(
+        "Figure (PNG)",
+        icon=viser.Icon.PHOTO,
+        hint="the layer strip plus renders of the clouds from the current view",
+    )
+    cloud_format = gui.add_dropdown("Point-cloud format", ("ply", "glb"), initial_value="ply")
+    clouds = {name: gui.add_button(f"Cloud: {CLOUD_TITLES[name]}", icon=viser.Icon.CLOUD_DOWNLOAD) for name in CLOUDS}
+    layers = gui.add_button("Layers (NPZ)", icon=viser.Icon.FILE_ZIP)
+    recording = gui.add_button("Session recording (.rrd)", icon=viser.Icon.MOVIE)
+    return ExportPanel(figure, cloud_format, clouds, layers, recording)
 
 
 def _thumb(image: np.ndarray, width: int = GUI_IMAGE_WIDTH) -> np.ndarray:
