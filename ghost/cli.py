@@ -1,10 +1,14 @@
 """`ghost`: the library's command line (run, init-weights, eval, ...). Heavy imports happen inside each command."""
 
+# Only this module and ghost/train/cli.py know flags and exit codes: the library raises ValueError or
+# FileNotFoundError with a message a user can act on; the commands here print it and pick the exit code.
+
 from __future__ import annotations
 
 import argparse
 import sys
 from pathlib import Path
+from typing import Any
 
 
 def add_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
@@ -17,6 +21,33 @@ def add_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="torch.compile the networks: faster per image, after a first image that compiles (about a minute)",
     )
+
+
+def add_depth_model_arguments(parser: argparse.ArgumentParser, *, default: str = "mono-lite") -> None:
+    """The depth-model flags shared by ``ghost eval``, ``ghost predict`` and ``ghost-viz``."""
+    parser.add_argument(
+        "--depth", default=default, help=f"depth model spec, e.g. mono-lite, moge2, file:DIR (default {default})"
+    )
+    parser.add_argument("--depth-weights", type=Path, help="local weights file or folder for the depth model")
+    parser.add_argument("--depth-variant", help="model variant where the model has several (see docs/DOWNSTREAM.md)")
+    parser.add_argument("--depth-option", action="append", metavar="KEY=VALUE",
+                        help="extra adapter option, repeatable (e.g. device=cuda, repo=/opt/Metric3D)")  # fmt: skip
+
+
+def depth_model_options(args: argparse.Namespace) -> dict[str, Any]:
+    """Keyword options for ``get_depth_model`` from the flags of ``add_depth_model_arguments``.
+
+    Reads ``args.depth_weights`` -> ``weights``, ``args.depth_variant`` -> ``variant`` and the
+    repeated ``args.depth_option`` KEY=VALUE pairs, each only when present and set.
+    """
+    from ghost.downstream.common import parse_depth_options
+
+    options = parse_depth_options(getattr(args, "depth_option", None))
+    if getattr(args, "depth_weights", None):
+        options["weights"] = args.depth_weights
+    if getattr(args, "depth_variant", None):
+        options["variant"] = args.depth_variant
+    return options
 
 
 def _error(message: str) -> None:
@@ -120,10 +151,158 @@ def cmd_convert(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_eval(args: argparse.Namespace) -> int:
-    from ghost.evaluate import run_eval_command
+def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of ``ghost eval``."""
+    from ghost.evaluate import ALIGNMENTS, GT_NORMALS
 
-    return run_eval_command(args)
+    parser.add_argument("--data", type=Path, required=True, help="dataset folder (ClearGrasp, synth-v1, ...)")
+    add_depth_model_arguments(parser)
+    parser.add_argument("--weights", type=Path, help="GHOST weights directory (default: the embedded GHOST-lite)")
+    parser.add_argument("--ablate", action="store_true", help="also score the paper's Table 5 configurations")
+    parser.add_argument("--align", choices=tuple(ALIGNMENTS), default="scale_shift",
+                        help="fit of relative depth to the ground truth (metric models are never aligned)")  # fmt: skip
+    parser.add_argument("--gt-normals", choices=GT_NORMALS, default="stored",
+                        help="reference normals: the dataset's (stored) or derived from its depth (depth)")  # fmt: skip
+    parser.add_argument("--gt-mask", action="store_true",
+                        help="give GHOST each frame's ground-truth mask (TransDINO replaced by the truth)")  # fmt: skip
+    parser.add_argument(
+        "--blur",
+        type=float,
+        default=0.0,
+        metavar="PIXELS",
+        help="blur every input photo by a Gaussian of this sigma first (robustness to a render's noise)",
+    )
+    parser.add_argument("--limit", type=int, help="score only the first N frames")
+    parser.add_argument("--out", type=Path, required=True, help="output folder for summary.* and frames.csv")
+
+
+def run_eval_command(args: argparse.Namespace) -> int:
+    """Run ``ghost eval`` from parsed arguments; print the table; 0 on success, 2 on a setup error."""
+    from ghost.checkpoint import default_weights_dir
+    from ghost.downstream import get_depth_model
+    from ghost.evaluate import evaluate
+    from ghost.pipeline import GhostPipeline
+
+    try:
+        depth_model = get_depth_model(args.depth, **depth_model_options(args))
+        pipeline = GhostPipeline.from_pretrained(args.weights if args.weights is not None else default_weights_dir())
+        # getattr: callers that build the Namespace by hand may leave out the newer flags.
+        summary = evaluate(
+            args.data, depth_model, pipeline, args.out,
+            ablate=args.ablate, limit=args.limit, align=getattr(args, "align", "scale_shift"),
+            gt_normals=getattr(args, "gt_normals", "stored"), gt_mask=getattr(args, "gt_mask", False),
+            input_blur=getattr(args, "blur", 0.0),
+        )  # fmt: skip
+    except (FileNotFoundError, ValueError) as error:
+        print(f"ghost eval: {error}", file=sys.stderr)
+        return 2
+    print((Path(args.out) / "summary.md").read_text())
+    return 0 if summary else 1
+
+
+def add_compare_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of ``ghost compare``."""
+    from ghost.compare import DEFAULT_METRICS
+
+    parser.add_argument("a", type=Path, help="the baseline `ghost eval` output folder")
+    parser.add_argument("b", type=Path, help="the `ghost eval` output folder compared with it")
+    parser.add_argument(
+        "--metric",
+        action="append",
+        dest="metrics",
+        help=f"a frames.csv or stages.csv column (repeatable; default: {', '.join(DEFAULT_METRICS)})",
+    )
+
+
+def run_compare_command(args: argparse.Namespace) -> int:
+    """Run ``ghost compare``; 0 on success, 1 when the folders share nothing, 2 when one is missing."""
+    from ghost.compare import DEFAULT_METRICS, compare, markdown
+
+    try:
+        lines = compare(args.a, args.b, tuple(args.metrics or DEFAULT_METRICS))
+    except FileNotFoundError as error:
+        print(f"ghost compare: error: {error}", file=sys.stderr)
+        return 2
+    if not lines:
+        print(f"ghost compare: error: {args.a} and {args.b} share no scored row and metric", file=sys.stderr)
+        return 1
+    print(markdown(lines, args.a, args.b), end="")
+    return 0
+
+
+def add_prepare_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of ``ghost prepare``."""
+    parser.add_argument(
+        "--data", type=Path, required=True, help="dataset folder (ClearGrasp, synth-v1, a folder of images)"
+    )
+    parser.add_argument(
+        "--out", type=Path, required=True, help="output folder: <frame>/<variant>.rgb.png + manifest.json"
+    )
+    add_pipeline_arguments(parser)
+    parser.add_argument(
+        "--ablate", action="store_true", help="also write the Table 5 composites (for ghost eval --ablate)"
+    )
+    parser.add_argument("--limit", type=int, help="only the first N frames")
+
+
+def run_prepare_command(args: argparse.Namespace) -> int:
+    """Run ``ghost prepare`` from parsed arguments; 0 on success, 2 on a setup error."""
+    from ghost.prepare import MANIFEST, prepare
+
+    try:
+        manifest = prepare(
+            args.data,
+            args.out,
+            weights=args.weights,
+            dinov3=args.dinov3,
+            bf16=args.bf16,
+            compile=args.compile,
+            ablate=args.ablate,
+            limit=args.limit,
+        )
+    except (FileNotFoundError, ValueError) as error:
+        print(f"ghost prepare: {error}", file=sys.stderr)
+        return 2
+    frames = manifest["frames"]
+    variants = sorted({v for f in frames for v in f["images"]})
+    print(f"wrote {len(frames)} frames ({', '.join(variants)}) and {MANIFEST} to {args.out}")
+    if not manifest["ghost_trained"]:
+        print(
+            "ghost prepare: warning: the GHOST weights are untrained (random): the composites are meaningless",
+            file=sys.stderr,
+        )
+    print(
+        "next: write <frame>/<variant>.npy beside each image, then: "
+        f"ghost eval --data {args.data} --depth file:{args.out}"
+    )
+    return 0
+
+
+def add_predict_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of ``ghost predict``, the depth machine's side of ``ghost prepare``."""
+    from ghost.data.io import DEPTH_SUFFIXES
+
+    parser.add_argument("out", type=Path, help="the folder `ghost prepare` wrote")
+    parser.add_argument("--depth", required=True, help="depth model spec, e.g. moge2, da3, depth-pro")
+    parser.add_argument("--depth-weights", type=Path, help="the depth model's weights (file or folder)")
+    parser.add_argument("--depth-variant", help="model variant, where the model has several")
+    parser.add_argument("--depth-option", action="append", metavar="KEY=VALUE", help="model option (repeatable)")
+    parser.add_argument("--format", choices=[s.lstrip(".") for s in DEPTH_SUFFIXES], default="npy")
+
+
+def run_predict_command(args: argparse.Namespace) -> int:
+    """Run ``ghost predict``: depth beside every prepared image; 0 on success, 2 on a setup error."""
+    from ghost.downstream import get_depth_model
+    from ghost.prepare import predict_prepared
+
+    try:
+        model = get_depth_model(args.depth, **depth_model_options(args))
+        written = predict_prepared(args.out, model, suffix=f".{args.format}")
+    except (FileNotFoundError, ValueError) as error:
+        print(f"ghost prepare predict: {error}", file=sys.stderr)
+        return 2
+    print(f"wrote {written} depth maps and model.json to {args.out}")
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -155,23 +334,23 @@ def build_parser() -> argparse.ArgumentParser:
     convert.add_argument("--source", type=Path, help="a .pth to read instead of the installed package's")
     convert.set_defaults(handler=cmd_convert)
 
-    from ghost.evaluate import add_eval_arguments
-
     evaluate = commands.add_parser("eval", help="score raw vs GHOST depth against ground truth")
     add_eval_arguments(evaluate)
-    evaluate.set_defaults(handler=cmd_eval)
-
-    from ghost.compare import add_compare_arguments, run_compare_command
+    evaluate.set_defaults(handler=run_eval_command)
 
     compare = commands.add_parser("compare", help="pair two `ghost eval` outputs frame by frame (mean difference ± SE)")
     add_compare_arguments(compare)
     compare.set_defaults(handler=run_compare_command)
 
-    from ghost.prepare import add_prepare_arguments, run_prepare_command
-
     prepare = commands.add_parser("prepare", help="write raw + GHOST images for depth computed elsewhere")
     add_prepare_arguments(prepare)
     prepare.set_defaults(handler=run_prepare_command)
+
+    predict = commands.add_parser(
+        "predict", help="on the depth machine: write a depth model's depth beside every image `ghost prepare` wrote"
+    )
+    add_predict_arguments(predict)
+    predict.set_defaults(handler=run_predict_command)
 
     from ghost.train.cli import add_train_arguments
 

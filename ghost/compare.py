@@ -8,10 +8,8 @@ Rows come from frames.csv (per frame and row), stage scores from stages.csv (per
 
 from __future__ import annotations
 
-import argparse
 import csv
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -88,27 +86,3 @@ def markdown(lines: list[dict[str, object]], a: Path, b: Path) -> str:
             f"| {line['diff']:+.4f} ± {line['se']:.4f} |"
         )
     return "\n".join(out) + "\n"
-
-
-def add_compare_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("a", type=Path, help="the baseline `ghost eval` output folder")
-    parser.add_argument("b", type=Path, help="the `ghost eval` output folder compared with it")
-    parser.add_argument(
-        "--metric",
-        action="append",
-        dest="metrics",
-        help=f"a frames.csv or stages.csv column (repeatable; default: {', '.join(DEFAULT_METRICS)})",
-    )
-
-
-def run_compare_command(args: argparse.Namespace) -> int:
-    try:
-        lines = compare(args.a, args.b, tuple(args.metrics or DEFAULT_METRICS))
-    except FileNotFoundError as error:
-        print(f"ghost compare: error: {error}", file=sys.stderr)
-        return 2
-    if not lines:
-        print(f"ghost compare: error: {args.a} and {args.b} share no scored row and metric", file=sys.stderr)
-        return 1
-    print(markdown(lines, args.a, args.b), end="")
-    return 0

@@ -22,12 +22,12 @@ the ground truth: TransDINO mIoU, DAF-Net normals, TransDecomp reconstruction L1
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import math
 import sys
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -112,43 +112,71 @@ def evaluate(
     frames = frames[:limit] if limit is not None else frames
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    frame_options = dict(ablate=ablate, align=align, normal_baseline=normal_baseline, gt_normals=gt_normals,
+                         gt_mask=gt_mask, input_blur=input_blur)  # fmt: skip
+    scores = score_frames(frames, depth_model, pipeline, progress=progress, **frame_options)
+    summary = {row: mean_metrics(scores.rows[row]) for row in ROW_ORDER if row in scores.rows}
+    notes = summary_notes(len(frames), scores.failures, pipeline, align=align, gt_normals=gt_normals,
+                          gt_mask=gt_mask, input_blur=input_blur)  # fmt: skip
+    model_name = getattr(depth_model, "name", type(depth_model).__name__)
+    write_summary(out, summary, model_name, notes)
+    write_frames(out, scores)
+    return summary
 
+
+@dataclass
+class FrameScores:
+    """What ``score_frames`` gathers: per-row and per-stage metrics, and the lines of the CSV files."""
+
+    rows: dict[str, list[dict[str, float]]] = field(default_factory=dict)
+    stages: dict[str, list[dict[str, float]]] = field(default_factory=dict)
+    lines: list[dict[str, Any]] = field(default_factory=list)  # frames.csv
+    stage_lines: list[dict[str, Any]] = field(default_factory=list)  # stages.csv
+    failures: list[tuple[str, str]] = field(default_factory=list)  # (frame, reason)
+
+
+def score_frames(
+    frames: Sequence[Sample], depth_model: DepthModel, pipeline: Pipeline | None, *, progress: bool = True, **options
+) -> FrameScores:
+    """``evaluate_frame`` on every frame (``options`` are its keywords), a failed frame recorded, not raised."""
     from tqdm import tqdm
 
-    rows: dict[str, list[dict[str, float]]] = {}
-    stages: dict[str, list[dict[str, float]]] = {}
-    lines: list[dict[str, Any]] = []
-    stage_lines: list[dict[str, Any]] = []
-    failures: list[tuple[str, str]] = []
+    scores = FrameScores()
     bar = tqdm(range(len(frames)), desc="ghost eval", unit="frame", disable=not progress, file=sys.stderr)
     for index in bar:
         name = f"#{index}"
         try:
             sample = frames[index]
             name = sample.name
-            scored, stage_scores = evaluate_frame(
-                sample, depth_model, pipeline, ablate=ablate, align=align,
-                normal_baseline=normal_baseline, gt_normals=gt_normals, gt_mask=gt_mask, input_blur=input_blur,
-            )  # fmt: skip
+            scored, stage_scores = evaluate_frame(sample, depth_model, pipeline, **options)
         except Exception as error:  # one bad frame must not end a long evaluation
-            failures.append((name, f"{type(error).__name__}: {error}"))
-            bar.write(f"ghost eval: skipped frame {name}: {failures[-1][1]}", file=sys.stderr)
-            lines.append({"frame": name, "row": "", "error": failures[-1][1]})
+            scores.failures.append((name, f"{type(error).__name__}: {error}"))
+            bar.write(f"ghost eval: skipped frame {name}: {scores.failures[-1][1]}", file=sys.stderr)
+            scores.lines.append({"frame": name, "row": "", "error": scores.failures[-1][1]})
             continue
         for row, (values, scale, shift) in scored.items():
-            rows.setdefault(row, []).append(values)
-            lines.append({"frame": name, "row": row, "scale": scale, "shift": shift, **values, "error": ""})
+            scores.rows.setdefault(row, []).append(values)
+            scores.lines.append({"frame": name, "row": row, "scale": scale, "shift": shift, **values, "error": ""})
         for stage, values in stage_scores.items():
-            stages.setdefault(stage, []).append(values)
+            scores.stages.setdefault(stage, []).append(values)
         if stage_scores:
-            stage_lines.append({"frame": name, **stage_columns(stage_scores)})
+            scores.stage_lines.append({"frame": name, **stage_columns(stage_scores)})
+    return scores
 
-    summary = {row: mean_metrics(rows[row]) for row in ROW_ORDER if row in rows}
-    stage_summary = {stage: mean_metrics(values) for stage, values in stages.items()}
-    model_name = getattr(depth_model, "name", type(depth_model).__name__)
-    n_scored = len(frames) - len(failures)
+
+def summary_notes(
+    n_frames: int,
+    failures: Sequence[tuple[str, str]],
+    pipeline: Pipeline | None,
+    *,
+    align: str,
+    gt_normals: str,
+    gt_mask: bool,
+    input_blur: float,
+) -> list[str]:
+    """The lines under summary.md's table: what was scored, how, and what was skipped."""
     notes = [
-        f"{n_scored} of {len(frames)} frames scored; alignment: {align} (non-metric models only); "
+        f"{n_frames - len(failures)} of {n_frames} frames scored; alignment: {align} (non-metric models only); "
         f"reference normals: {gt_normals}."
     ]
     if gt_mask:
@@ -158,17 +186,7 @@ def evaluate(
     notes += [f"Skipped {name}: {reason}" for name, reason in failures]
     if pipeline is not None and not getattr(pipeline, "trained", True):
         notes.append("The GHOST weights are untrained (random): the GHOST rows are meaningless.")
-    write_json(out / "summary.json", summary)
-    (out / "summary.md").write_text(markdown_table(summary, model_name, notes))
-    summary_lines = [{"row": row, **values} for row, values in summary.items()]
-    write_csv(out / "summary.csv", summary_lines, ("row", *METRIC_COLUMNS))
-    frame_columns = ("frame", "row", "scale", "shift", *METRIC_COLUMNS, "error")
-    write_csv(out / "frames.csv", lines, frame_columns)
-    if stage_summary:
-        write_json(out / "stages.json", stage_summary)
-        columns = list(dict.fromkeys(k for line in stage_lines for k in line))
-        write_csv(out / "stages.csv", stage_lines, columns)
-    return summary
+    return notes
 
 
 def evaluate_frame(
@@ -305,6 +323,24 @@ def write_csv(path: Path, lines: list[dict[str, Any]], columns: Sequence[str]) -
             writer.writerow({k: ("" if isinstance(v, float) and math.isnan(v) else v) for k, v in line.items()})
 
 
+def write_summary(out: Path, summary: dict[str, dict[str, float]], model: str, notes: Sequence[str]) -> None:
+    """summary.json, summary.md and summary.csv."""
+    write_json(out / "summary.json", summary)
+    (out / "summary.md").write_text(markdown_table(summary, model, notes))
+    summary_lines = [{"row": row, **values} for row, values in summary.items()]
+    write_csv(out / "summary.csv", summary_lines, ("row", *METRIC_COLUMNS))
+
+
+def write_frames(out: Path, scores: FrameScores) -> None:
+    """frames.csv and, where GHOST ran, stages.json and stages.csv."""
+    write_csv(out / "frames.csv", scores.lines, ("frame", "row", "scale", "shift", *METRIC_COLUMNS, "error"))
+    stage_summary = {stage: mean_metrics(values) for stage, values in scores.stages.items()}
+    if stage_summary:
+        write_json(out / "stages.json", stage_summary)
+        columns = list(dict.fromkeys(k for line in scores.stage_lines for k in line))
+        write_csv(out / "stages.csv", scores.stage_lines, columns)
+
+
 def markdown_table(summary: dict[str, dict[str, float]], model: str, notes: Sequence[str] = ()) -> str:
     """The summary as a Markdown table with Table 2's fourteen columns (depth in m, normals in degrees)."""
 
@@ -324,59 +360,3 @@ def markdown_table(summary: dict[str, dict[str, float]], model: str, notes: Sequ
     lines += ["", "Depth metrics inside the ground-truth mask (RMSE, MAE in metres); normal metrics in degrees and %."]
     lines += [f"- {note}" for note in notes]
     return "\n".join(lines) + "\n"
-
-
-# --- command line -----------------------------------------------------------------------------
-
-
-def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
-    """The flags of ``ghost eval``."""
-    parser.add_argument("--data", type=Path, required=True, help="dataset folder (ClearGrasp, synth-v1, ...)")
-    from ghost.downstream.common import add_depth_model_arguments
-
-    add_depth_model_arguments(parser)
-    parser.add_argument("--weights", type=Path, help="GHOST weights directory (default: the embedded GHOST-lite)")
-    parser.add_argument("--ablate", action="store_true", help="also score the paper's Table 5 configurations")
-    parser.add_argument("--align", choices=tuple(ALIGNMENTS), default="scale_shift",
-                        help="fit of relative depth to the ground truth (metric models are never aligned)")  # fmt: skip
-    parser.add_argument("--gt-normals", choices=GT_NORMALS, default="stored",
-                        help="reference normals: the dataset's (stored) or derived from its depth (depth)")  # fmt: skip
-    parser.add_argument("--gt-mask", action="store_true",
-                        help="give GHOST each frame's ground-truth mask (TransDINO replaced by the truth)")  # fmt: skip
-    parser.add_argument(
-        "--blur",
-        type=float,
-        default=0.0,
-        metavar="PIXELS",
-        help="blur every input photo by a Gaussian of this sigma first (robustness to a render's noise)",
-    )
-    parser.add_argument("--limit", type=int, help="score only the first N frames")
-    parser.add_argument("--out", type=Path, required=True, help="output folder for summary.* and frames.csv")
-
-
-def run_eval_command(args: argparse.Namespace) -> int:
-    """Run ``ghost eval`` from parsed arguments; print the table; 0 on success, 2 on a setup error."""
-    from ghost.downstream import get_depth_model
-    from ghost.downstream.common import depth_model_options
-
-    try:
-        depth_model = get_depth_model(args.depth, **depth_model_options(args))
-        from ghost.pipeline import GhostPipeline
-
-        weights = args.weights
-        if weights is None:
-            from ghost.checkpoint import default_weights_dir
-
-            weights = default_weights_dir()
-        pipeline = GhostPipeline.from_pretrained(weights)
-        summary = evaluate(
-            args.data, depth_model, pipeline, args.out,
-            ablate=args.ablate, limit=args.limit, align=getattr(args, "align", "scale_shift"),
-            gt_normals=getattr(args, "gt_normals", "stored"), gt_mask=getattr(args, "gt_mask", False),
-            input_blur=getattr(args, "blur", 0.0),
-        )  # fmt: skip
-    except (FileNotFoundError, ValueError) as error:
-        print(f"ghost eval: {error}", file=sys.stderr)
-        return 2
-    print((Path(args.out) / "summary.md").read_text())
-    return 0 if summary else 1

@@ -25,16 +25,13 @@ never overwrite it.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ghost.cli import add_pipeline_arguments
 from ghost.data.io import DEPTH_SUFFIXES
 
 MANIFEST = "manifest.json"
@@ -212,81 +209,3 @@ def predict_prepared(
     info = {"name": name or getattr(depth_model, "name", type(depth_model).__name__), "metric": bool(metric)}
     (out / "model.json").write_text(json.dumps(info, indent=2) + "\n")
     return written
-
-
-# --- command line -----------------------------------------------------------------------------
-
-
-def add_prepare_arguments(parser: argparse.ArgumentParser) -> None:
-    """The flags of ``ghost prepare``."""
-    parser.add_argument(
-        "--data", type=Path, required=True, help="dataset folder (ClearGrasp, synth-v1, a folder of images)"
-    )
-    parser.add_argument(
-        "--out", type=Path, required=True, help="output folder: <frame>/<variant>.rgb.png + manifest.json"
-    )
-    add_pipeline_arguments(parser)
-    parser.add_argument(
-        "--ablate", action="store_true", help="also write the Table 5 composites (for ghost eval --ablate)"
-    )
-    parser.add_argument("--limit", type=int, help="only the first N frames")
-
-
-def run_prepare_command(args: argparse.Namespace) -> int:
-    """Run ``ghost prepare`` from parsed arguments; 0 on success, 2 on a setup error."""
-    try:
-        manifest = prepare(
-            args.data,
-            args.out,
-            weights=args.weights,
-            dinov3=args.dinov3,
-            bf16=args.bf16,
-            compile=args.compile,
-            ablate=args.ablate,
-            limit=args.limit,
-        )
-    except (FileNotFoundError, ValueError) as error:
-        print(f"ghost prepare: {error}", file=sys.stderr)
-        return 2
-    frames = manifest["frames"]
-    variants = sorted({v for f in frames for v in f["images"]})
-    print(f"wrote {len(frames)} frames ({', '.join(variants)}) and {MANIFEST} to {args.out}")
-    if not manifest["ghost_trained"]:
-        print(
-            "ghost prepare: warning: the GHOST weights are untrained (random): the composites are meaningless",
-            file=sys.stderr,
-        )
-    print(
-        "next: write <frame>/<variant>.npy beside each image, then: "
-        f"ghost eval --data {args.data} --depth file:{args.out}"
-    )
-    return 0
-
-
-def _main(argv: Sequence[str] | None = None) -> int:
-    """``python -m ghost.prepare predict OUT --depth NAME --depth-weights PATH``: the depth machine's side."""
-    from ghost.downstream import get_depth_model
-    from ghost.downstream.common import depth_model_options
-
-    parser = argparse.ArgumentParser(prog="python -m ghost.prepare", description=_main.__doc__)
-    commands = parser.add_subparsers(dest="command", required=True)
-    predict = commands.add_parser("predict", help="write depth beside every prepared image")
-    predict.add_argument("out", type=Path, help="the folder `ghost prepare` wrote")
-    predict.add_argument("--depth", required=True, help="depth model spec, e.g. moge2, da3, depth-pro")
-    predict.add_argument("--depth-weights", type=Path, help="the depth model's weights (file or folder)")
-    predict.add_argument("--depth-variant", help="model variant, where the model has several")
-    predict.add_argument("--depth-option", action="append", metavar="KEY=VALUE", help="model option (repeatable)")
-    predict.add_argument("--format", choices=[s.lstrip(".") for s in DEPTH_SUFFIXES], default="npy")
-    args = parser.parse_args(argv)
-    try:
-        model = get_depth_model(args.depth, **depth_model_options(args))
-        written = predict_prepared(args.out, model, suffix=f".{args.format}")
-    except (FileNotFoundError, ValueError) as error:
-        print(f"ghost prepare predict: {error}", file=sys.stderr)
-        return 2
-    print(f"wrote {written} depth maps and model.json to {args.out}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(_main())

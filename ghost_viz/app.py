@@ -23,9 +23,9 @@ import numpy as np
 import viser
 
 from ghost.checkpoint import CheckpointError
+from ghost.cli import add_depth_model_arguments, depth_model_options
 from ghost.data import Sample, open_dataset
 from ghost.downstream import available_depth_models
-from ghost.downstream.common import add_depth_model_arguments, depth_model_options
 from ghost_viz.engine import Engine
 from ghost_viz.inputs import fit_for_models
 from ghost_viz.origin import OriginPolicy, guard_handshakes

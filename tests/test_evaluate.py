@@ -9,10 +9,11 @@ import json
 import numpy as np
 import pytest
 
+from ghost.cli import add_eval_arguments, run_eval_command
 from ghost.data import open_dataset
 from ghost.data.io import write_depth
 from ghost.downstream import get_depth_model
-from ghost.evaluate import ABLATIONS, add_eval_arguments, evaluate, run_eval_command
+from ghost.evaluate import ABLATIONS, evaluate
 from ghost.layers import GhostLayers
 
 

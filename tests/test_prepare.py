@@ -10,11 +10,12 @@ import numpy as np
 import pytest
 
 from ghost.checkpoint import init_weights
+from ghost.cli import add_prepare_arguments, run_prepare_command
 from ghost.data import open_dataset, read_image, read_mask
 from ghost.data.io import write_depth
 from ghost.downstream import get_depth_model
 from ghost.downstream.base import DepthPrediction
-from ghost.prepare import add_prepare_arguments, predict_prepared, read_manifest, run_prepare_command
+from ghost.prepare import predict_prepared, read_manifest
 
 FRAMES = 2
 
@@ -129,14 +130,14 @@ def test_preparing_again_removes_depth_that_answers_old_images(synth_val_dir, tm
 def test_predict_command_on_the_depth_machine(prepared, tmp_path, monkeypatch) -> None:
     import shutil
 
+    from ghost.cli import main
     from ghost.downstream import registry
-    from ghost.prepare import _main
 
     monkeypatch.setattr(registry, "_REGISTRY", dict(registry._REGISTRY))
     registry.register_depth_model("half", lambda **options: HalfDepth())
     copy = tmp_path / "copy"
     shutil.copytree(prepared, copy)
-    assert _main(["predict", str(copy), "--depth", "half", "--format", "exr"]) == 0
+    assert main(["predict", str(copy), "--depth", "half", "--format", "exr"]) == 0
     entry = read_manifest(copy)["frames"][1]
     assert (copy / f"{entry['depth']['raw']}.exr").is_file()
-    assert _main(["predict", str(copy), "--depth", "moge2"]) == 2  # no weights: one message, no traceback
+    assert main(["predict", str(copy), "--depth", "moge2"]) == 2  # no weights: one message, no traceback

@@ -283,28 +283,3 @@ def parse_depth_options(items: list[str] | None) -> dict[str, Any]:
             parsed = value
         options[key.strip().replace("-", "_")] = parsed
     return options
-
-
-def depth_model_options(args: Any) -> dict[str, Any]:
-    """Keyword options for ``get_depth_model`` from parsed CLI arguments.
-
-    Reads ``args.depth_weights`` -> ``weights``, ``args.depth_variant`` -> ``variant`` and the
-    repeated ``args.depth_option`` KEY=VALUE pairs, each only when present and set.
-    """
-    options = parse_depth_options(getattr(args, "depth_option", None))
-    if getattr(args, "depth_weights", None):
-        options["weights"] = args.depth_weights
-    if getattr(args, "depth_variant", None):
-        options["variant"] = args.depth_variant
-    return options
-
-
-def add_depth_model_arguments(parser: Any, *, default: str = "mono-lite") -> None:
-    """The depth-model flags shared by ``ghost eval``, ``ghost prepare predict`` and ``ghost-viz``."""
-    parser.add_argument(
-        "--depth", default=default, help=f"depth model spec, e.g. mono-lite, moge2, file:DIR (default {default})"
-    )
-    parser.add_argument("--depth-weights", type=Path, help="local weights file or folder for the depth model")
-    parser.add_argument("--depth-variant", help="model variant where the model has several (see docs/DOWNSTREAM.md)")
-    parser.add_argument("--depth-option", action="append", metavar="KEY=VALUE",
-                        help="extra adapter option, repeatable (e.g. device=cuda, repo=/opt/Metric3D)")  # fmt: skip
