@@ -103,7 +103,7 @@ def test_config_overrides_reach_the_network_and_survive_export(frames, tmp_path)
     saved = json.loads((tmp_path / "transdecomp.json").read_text())
     assert saved["config"]["encoder_channels"] == [4, 8, 16, 32]
 
-    with pytest.raises(SystemExit, match="no field encoder_widths"):
+    with pytest.raises(ValueError, match="no field encoder_widths"):
         TransDecompTask(frames, frames, SIZE, upstream={}, config_overrides={"encoder_widths": [4]})
 
 
@@ -301,7 +301,7 @@ def test_background_negatives_need_backgrounds(frames):
     from ghost.train.stages import TransDINOTask
 
     without = {k: v for k, v in frames.items() if k != "background"}
-    with pytest.raises(SystemExit, match="background-imgs"):
+    with pytest.raises(ValueError, match="background-imgs"):
         TransDINOTask(without, frames, SIZE, upstream={}, background_negatives=0.25)
 
 
@@ -350,7 +350,7 @@ def test_average_runs_is_the_mean_of_their_weights(frames, tmp_path):
     narrow = TransDecompTask(frames, frames, SIZE, upstream={}, config_overrides={"encoder_channels": [4, 8, 16, 32]})
     (tmp_path / "narrow").mkdir()
     narrow.export(tmp_path / "narrow", {"trained": True})
-    with pytest.raises(SystemExit, match="differ in architecture"):
+    with pytest.raises(ValueError, match="differ in architecture"):
         average_runs([tmp_path / "run0", tmp_path / "narrow"], "transdecomp", tmp_path / "bad")
 
 
@@ -448,5 +448,14 @@ def test_a_pipeline_assembles_on_the_imagenet_backbone_and_refuses_mixed_backbon
     layers = pipeline(np.random.default_rng(0).random((96, 128, 3), dtype=np.float32))
     assert layers.mask.shape == (96, 128) and np.isfinite(layers.normal).all() and np.isfinite(layers.composite).all()
 
-    with pytest.raises(SystemExit, match="dafnet .* another backbone"):
+    with pytest.raises(ValueError, match="dafnet .* another backbone"):
         assemble({**runs, "dafnet": DEFAULT_WEIGHTS_DIR}, tmp_path / "mixed")
+
+
+def test_average_command_reports_a_setup_error_with_exit_code_2(tmp_path, capsys):
+    """The library raises ValueError; `ghost train average` prints it as one line and returns 2."""
+    from ghost.cli import main
+
+    assert main(["train", "average", "--stage", "transdecomp", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
+    assert capsys.readouterr().err == "ghost train: ghost train average needs two runs or more\n"
+    assert not (tmp_path / "o").exists()

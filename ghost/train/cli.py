@@ -209,6 +209,12 @@ def add_train_arguments(subparsers: argparse._SubParsersAction) -> None:
     avg.set_defaults(handler=cmd_average)
 
 
+def _setup_error(error: ValueError) -> int:
+    """The library's message for runs or options that cannot work together, as the command's error."""
+    print(f"ghost train: {error}", file=sys.stderr)
+    return 2
+
+
 def _load_caches(paths: list[Path], size: tuple[int, int], cache: Path):
     from ghost.train.cache import build_cache, concat_caches
 
@@ -252,7 +258,10 @@ def cmd_train(args: argparse.Namespace) -> int:
         max_steps=args.max_steps,
     )
     torch.manual_seed(args.seed)
-    task = _make_task(args, train_cache, val_cache)
+    try:
+        task = _make_task(args, train_cache, val_cache)
+    except ValueError as error:
+        return _setup_error(error)
     params = sum(p.numel() for m in task.trainable.values() for p in m.parameters())
     log(
         f"stage {args.stage}: {params / 1e6:.3f} M trainable parameters, "
@@ -351,14 +360,17 @@ def _rerun_recorder(path: Path, stage: str):
 def cmd_assemble(args: argparse.Namespace) -> int:
     from ghost.train.stages import assemble
 
-    root = assemble(
-        {s: getattr(args, s) for s in STAGES[:4]},
-        args.out,
-        fp16=args.fp16,
-        mask_size=args.mask_size,
-        mirror_mask=args.mirror_mask,
-        mask_threshold=args.mask_threshold,
-    )
+    try:
+        root = assemble(
+            {s: getattr(args, s) for s in STAGES[:4]},
+            args.out,
+            fp16=args.fp16,
+            mask_size=args.mask_size,
+            mirror_mask=args.mirror_mask,
+            mask_threshold=args.mask_threshold,
+        )
+    except ValueError as error:
+        return _setup_error(error)
     print(f"wrote {root}")
     print(json.dumps(json.loads((root / "manifest.json").read_text())["provenance"], indent=2))
     return 0
@@ -367,7 +379,11 @@ def cmd_assemble(args: argparse.Namespace) -> int:
 def cmd_average(args: argparse.Namespace) -> int:
     from ghost.train.stages import average_runs
 
-    print(f"wrote {average_runs(args.runs, args.stage, args.out)}")
+    try:
+        out = average_runs(args.runs, args.stage, args.out)
+    except ValueError as error:
+        return _setup_error(error)
+    print(f"wrote {out}")
     return 0
 
 

@@ -150,7 +150,7 @@ class StageTask:
         fields = {f.name for f in dataclasses.fields(preset)}
         unknown = sorted(set(self.config_overrides) - fields)
         if unknown:
-            raise SystemExit(
+            raise ValueError(
                 f"--config: {self.stage} has no field {', '.join(unknown)}; its fields: {', '.join(sorted(fields))}"
             )
         values = {k: tuple(v) if isinstance(v, list) else v for k, v in self.config_overrides.items()}
@@ -233,9 +233,9 @@ class TransDINOTask(StageTask):
     ) -> None:
         super().__init__(*args, **kwargs)
         if not 0.0 <= background_negatives < 1.0:
-            raise SystemExit(f"--background-negatives must lie in [0, 1), not {background_negatives}")
+            raise ValueError(f"--background-negatives must lie in [0, 1), not {background_negatives}")
         if background_negatives > 0 and "background" not in self.train_data:
-            raise SystemExit("--background-negatives needs background-imgs in every --data folder")
+            raise ValueError("--background-negatives needs background-imgs in every --data folder")
         self.background_negatives = background_negatives
         self.blur_sigma = blur_sigma
         self.frozen_backbone = "backbone" in self.upstream
@@ -469,7 +469,7 @@ def make_task(args, train_cache, val_cache) -> StageTask:
         run = runs[name]
         if run is None:
             flag = "--backbone" if name in ("backbone", "transdino") else f"--{name}-run"
-            raise SystemExit(f"ghost train {args.stage} needs a trained {name}: pass {flag} RUN_FOLDER")
+            raise ValueError(f"ghost train {args.stage} needs a trained {name}: pass {flag} RUN_FOLDER")
         upstream[name] = load_backbone_arg(run) if name == "backbone" else load_run_stage(run, name)[0]
     overrides = dict(args.config or [])
     if args.init is not None:
@@ -530,11 +530,11 @@ def average_runs(runs: list[Path], stage: str, out: Path) -> Path:
     TransDINO runs' frozen backbone must be the same in all of them and is kept.
     """
     if len(runs) < 2:
-        raise SystemExit("ghost train average needs two runs or more")
+        raise ValueError("ghost train average needs two runs or more")
     loaded = [load_run_stage(run, stage) for run in runs]
     configs = [json.dumps(info["config"], sort_keys=True) for _, info in loaded]
     if len(set(configs)) > 1:
-        raise SystemExit(
+        raise ValueError(
             f"ghost train average: the {stage} networks of {', '.join(map(str, runs))} differ in architecture"
         )
     if stage == "transdino":  # checked before anything is written
@@ -543,7 +543,7 @@ def average_runs(runs: list[Path], stage: str, out: Path) -> Path:
         if any(
             not torch.equal(other.state_dict()[key], value) for other, _ in others for key, value in reference.items()
         ):
-            raise SystemExit("ghost train average: the TransDINO runs were trained on different frozen backbones")
+            raise ValueError("ghost train average: the TransDINO runs were trained on different frozen backbones")
     states = [module.state_dict() for module, _ in loaded]
     mean = {
         key: (sum(state[key].double() for state in states) / len(states)).to(value.dtype)
@@ -589,7 +589,7 @@ def assemble(
         expected = backbone_fields(name, backbone.dim, backbone.layer_dims)
         got = {key: getattr(networks[name].config, key) for key in expected}
         if any(_as_list(got[key]) != _as_list(value) for key, value in expected.items()):
-            raise SystemExit(
+            raise ValueError(
                 f"ghost train assemble: the {name} of {runs[name]} was trained on another backbone "
                 f"({got}) than the TransDINO run's {backbone.spec()} ({expected}); train it with "
                 f"--backbone naming the same backbone"
