@@ -44,128 +44,146 @@ def add_train_arguments(subparsers: argparse._SubParsersAction) -> None:
     stages = train.add_subparsers(dest="stage", required=True)
     for stage in STAGES:
         p = stages.add_parser(stage, help=f"train {stage}")
-        p.add_argument(
-            "--data",
-            type=Path,
-            action="append",
-            required=True,
-            help="training split (repeatable: e.g. synth-v1/train and synth-v1/train-env)",
-        )
-        p.add_argument("--val", type=Path, help="validation split (default: DATA/../val)")
-        p.add_argument("--out", type=Path, required=True)
-        p.add_argument("--size", choices=("lite", "full"), default="lite")
-        p.add_argument(
-            "--resolution", type=_size, default=(256, 256), metavar="WxH", help="training input size (paper: 256x256)"
-        )
-        p.add_argument("--epochs", type=int, default=10)
-        p.add_argument("--batch-size", type=int, default=8)
-        p.add_argument("--lr", type=float, default=1e-3)
-        p.add_argument("--lr-min", type=float, default=1e-4)
-        p.add_argument("--seed", type=int, default=0)
-        p.add_argument("--checkpoint-every", type=int, default=200)
-        p.add_argument("--max-steps", type=int, help="stop after this many steps (the schedule still spans --epochs)")
-        p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint")
-        p.add_argument("--no-bf16", dest="bf16", action="store_false", help="train in fp32 (default: bf16 autocast)")
-        p.add_argument("--threads", type=int, help="torch threads (default: torch's choice)")
-        p.add_argument("--cache", type=Path, default=DEFAULT_CACHE, help="decoded-dataset cache folder")
-        p.add_argument("--val-limit", type=int, help="validate on the first N frames only")
-        p.add_argument("--rerun", type=Path, help="also log the validation curves to this .rrd recording")
-        if stage == "mono":
-            p.add_argument("--init", type=Path, help="start from this mono-lite weights directory (fine-tuning)")
-            p.add_argument(
-                "--object-weight",
-                type=float,
-                default=1.0,
-                help="loss weight of the painted objects' pixels relative to the rest",
-            )
-        if stage != "mono":
-            p.add_argument(
-                "--backbone",
-                type=Path,
-                help="a trained transdino run folder or weights directory: its frozen backbone (and, for --inputs "
-                "predicted, "
-                "its masks); or a `ghost convert`-ed EfficientNet-Lite file: ImageNet's, frozen, in DINOv3's role",
-            )
-            p.add_argument(
-                "--inputs",
-                choices=("gt", "predicted"),
-                default="gt",
-                help="train on ground-truth inputs (default) or on the predictions of --weights' earlier stages",
-            )
-            p.add_argument("--transdecomp-run", type=Path, help="a trained transdecomp run folder (alpha and F inputs)")
-            p.add_argument(
-                "--dafnet-run", type=Path, help="a trained dafnet run folder (normals, for --inputs predicted)"
-            )
-            p.add_argument(
-                "--init", type=Path, help="start from this run folder's or weights directory's weights (fine-tuning)"
-            )
-            p.add_argument(
-                "--min-crop",
-                type=float,
-                default=0.75,
-                help="smallest random crop side, as a fraction of the frame (1 = no cropping)",
-            )
-        p.add_argument(
-            "--config",
-            type=_config_item,
-            action="append",
-            metavar="FIELD=JSON",
-            help="override one field of the stage's preset config, e.g. resnet_depths=[2,2,2,2] (repeatable)",
-        )
-        p.add_argument(
-            "--max-aspect",
-            type=float,
-            metavar="W/H",
-            help="draw each crop's aspect between the resolution's and this one (1.78: 16:9 photos "
-            "squeezed to the model size, as the pipeline does) (default: the resolution's)",
-        )
-        p.add_argument(
-            "--camera",
-            action="store_true",
-            help="pass every training image through a camera model (blur, sensor noise, JPEG) applied "
-            "to every pixel alike (ghost.train.augment.CameraModel)",
-        )
-        if stage != "mono":
-            p.add_argument(
-                "--denoise",
-                type=float,
-                default=0.0,
-                metavar="H",
-                help="denoise the training frames once by non-local means of this strength in 8-bit levels "
-                "(0 = off), taking out the renders' Monte Carlo grain",
-            )
-        if stage == "transdino":
-            p.add_argument(
-                "--bce-weight",
-                type=float,
-                default=0.0,
-                help="weight of an extra binary cross-entropy term (0 = the paper's Dice + IoU)",
-            )
-            p.add_argument(
-                "--background-negatives",
-                type=float,
-                default=0.0,
-                metavar="FRACTION",
-                help="show this fraction of the frames as their glass-free background with an empty mask "
-                "(0 = the paper's recipe)",
-            )
-            p.add_argument(
-                "--blur-sigma",
-                type=float,
-                default=0.0,
-                metavar="PIXELS",
-                help="blur each training frame by a Gaussian of sigma drawn from [0, PIXELS], so that the "
-                "renders' Monte Carlo noise is no cue for glass (0 = no blur)",
-            )
-        if stage == "geosemtransnet":
-            p.add_argument(
-                "--opaque-weight",
-                type=float,
-                default=0.0,
-                help="weight of the extra L1 term towards opaque-rgb-imgs (0 = the paper's objective; "
-                "the embedded GHOST-lite uses 30, see its model card)",
-            )
+        _add_run_arguments(p)
+        _add_start_arguments(p, stage)
+        _add_augmentation_arguments(p, stage)
         p.set_defaults(handler=cmd_train)
+    _add_tool_commands(stages)
+
+
+def _add_run_arguments(p: argparse.ArgumentParser) -> None:
+    """Data, schedule and bookkeeping, the same for every stage."""
+    p.add_argument(
+        "--data",
+        type=Path,
+        action="append",
+        required=True,
+        help="training split (repeatable: e.g. synth-v1/train and synth-v1/train-env)",
+    )
+    p.add_argument("--val", type=Path, help="validation split (default: DATA/../val)")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--size", choices=("lite", "full"), default="lite")
+    p.add_argument(
+        "--resolution", type=_size, default=(256, 256), metavar="WxH", help="training input size (paper: 256x256)"
+    )
+    p.add_argument("--epochs", type=int, default=10)
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--lr-min", type=float, default=1e-4)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--checkpoint-every", type=int, default=200)
+    p.add_argument("--max-steps", type=int, help="stop after this many steps (the schedule still spans --epochs)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint")
+    p.add_argument("--no-bf16", dest="bf16", action="store_false", help="train in fp32 (default: bf16 autocast)")
+    p.add_argument("--threads", type=int, help="torch threads (default: torch's choice)")
+    p.add_argument("--cache", type=Path, default=DEFAULT_CACHE, help="decoded-dataset cache folder")
+    p.add_argument("--val-limit", type=int, help="validate on the first N frames only")
+    p.add_argument("--rerun", type=Path, help="also log the validation curves to this .rrd recording")
+
+
+def _add_start_arguments(p: argparse.ArgumentParser, stage: str) -> None:
+    """What a run starts from: earlier runs, initial weights, the inputs' source and the config."""
+    if stage == "mono":
+        p.add_argument("--init", type=Path, help="start from this mono-lite weights directory (fine-tuning)")
+        p.add_argument(
+            "--object-weight",
+            type=float,
+            default=1.0,
+            help="loss weight of the painted objects' pixels relative to the rest",
+        )
+    if stage != "mono":
+        p.add_argument(
+            "--backbone",
+            type=Path,
+            help="a trained transdino run folder or weights directory: its frozen backbone (and, for --inputs "
+            "predicted, its masks); or a `ghost convert`-ed EfficientNet-Lite file: ImageNet's, frozen, in "
+            "DINOv3's role",
+        )
+        p.add_argument(
+            "--inputs",
+            choices=("gt", "predicted"),
+            default="gt",
+            help="train on ground-truth inputs (default) or on the predictions of --weights' earlier stages",
+        )
+        p.add_argument("--transdecomp-run", type=Path, help="a trained transdecomp run folder (alpha and F inputs)")
+        p.add_argument("--dafnet-run", type=Path, help="a trained dafnet run folder (normals, for --inputs predicted)")
+        p.add_argument(
+            "--init", type=Path, help="start from this run folder's or weights directory's weights (fine-tuning)"
+        )
+        p.add_argument(
+            "--min-crop",
+            type=float,
+            default=0.75,
+            help="smallest random crop side, as a fraction of the frame (1 = no cropping)",
+        )
+    p.add_argument(
+        "--config",
+        type=_config_item,
+        action="append",
+        metavar="FIELD=JSON",
+        help="override one field of the stage's preset config, e.g. resnet_depths=[2,2,2,2] (repeatable)",
+    )
+
+
+def _add_augmentation_arguments(p: argparse.ArgumentParser, stage: str) -> None:
+    """How the training frames are shown, and the stage-specific extra loss terms."""
+    p.add_argument(
+        "--max-aspect",
+        type=float,
+        metavar="W/H",
+        help="draw each crop's aspect between the resolution's and this one (1.78: 16:9 photos "
+        "squeezed to the model size, as the pipeline does) (default: the resolution's)",
+    )
+    p.add_argument(
+        "--camera",
+        action="store_true",
+        help="pass every training image through a camera model (blur, sensor noise, JPEG) applied "
+        "to every pixel alike (ghost.train.augment.CameraModel)",
+    )
+    if stage != "mono":
+        p.add_argument(
+            "--denoise",
+            type=float,
+            default=0.0,
+            metavar="H",
+            help="denoise the training frames once by non-local means of this strength in 8-bit levels "
+            "(0 = off), taking out the renders' Monte Carlo grain",
+        )
+    if stage == "transdino":
+        p.add_argument(
+            "--bce-weight",
+            type=float,
+            default=0.0,
+            help="weight of an extra binary cross-entropy term (0 = the paper's Dice + IoU)",
+        )
+        p.add_argument(
+            "--background-negatives",
+            type=float,
+            default=0.0,
+            metavar="FRACTION",
+            help="show this fraction of the frames as their glass-free background with an empty mask "
+            "(0 = the paper's recipe)",
+        )
+        p.add_argument(
+            "--blur-sigma",
+            type=float,
+            default=0.0,
+            metavar="PIXELS",
+            help="blur each training frame by a Gaussian of sigma drawn from [0, PIXELS], so that the "
+            "renders' Monte Carlo noise is no cue for glass (0 = no blur)",
+        )
+    if stage == "geosemtransnet":
+        p.add_argument(
+            "--opaque-weight",
+            type=float,
+            default=0.0,
+            help="weight of the extra L1 term towards opaque-rgb-imgs (0 = the paper's objective; "
+            "the embedded GHOST-lite uses 30, see its model card)",
+        )
+
+
+def _add_tool_commands(stages: argparse._SubParsersAction) -> None:
+    """``ghost train export``, ``assemble`` and ``average``."""
     exp = stages.add_parser(
         "export", help="write a run's stage weights from its latest checkpoint (e.g. an interrupted run)"
     )
