@@ -287,6 +287,14 @@ def cmd_train(args: argparse.Namespace) -> int:
     )
     recorder = _rerun_recorder(args.rerun, args.stage) if args.rerun else None
     summary = train(task, config, args.out, resume=args.resume, log=log, on_epoch_end=recorder)
+    provenance = _provenance(args, summary, val_path)
+    task.export(args.out, provenance)
+    log(f"done: {summary['step']} steps in {summary['wall_time_s']:.0f} s; weights in {args.out}")
+    return 0
+
+
+def _provenance(args: argparse.Namespace, summary: dict, val_path: Path) -> dict:
+    """What the exported weights record about the run that made them."""
     provenance = {
         "trained": True,
         "stage": args.stage,
@@ -321,9 +329,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     for option in ("init", "backbone", "transdecomp_run", "dafnet_run"):
         if getattr(args, option, None) is not None:
             provenance[option] = str(getattr(args, option))
-    task.export(args.out, provenance)
-    log(f"done: {summary['step']} steps in {summary['wall_time_s']:.0f} s; weights in {args.out}")
-    return 0
+    return provenance
 
 
 def _make_task(args, train_cache, val_cache):
