@@ -131,6 +131,51 @@ def load_checkpoint(folder: Path, task: Task, optimizer: torch.optim.Optimizer) 
     return scalars
 
 
+def _resume(ckpt: Path, task: Task, optimizer, log: Callable[[str], None], total: int):
+    """(step, wall time so far, running loss) of the checkpoint in ``ckpt``, loaded into task and
+    optimizer; a fresh start when there is none."""
+    if not (ckpt / "state.json").is_file():
+        log(f"nothing to resume in {ckpt}; starting from scratch")
+        return 0, 0.0, None
+    scalars = load_checkpoint(ckpt, task, optimizer)
+    log(f"resumed from {ckpt} at step {scalars['step']}/{total}")
+    return scalars["step"], scalars["wall_time_s"], scalars.get("running_loss")
+
+
+def _optimisation_step(task: Task, optimizer, params, config: TrainConfig, indices, lr: float, step: int):
+    """One AdamW step on the batch ``indices`` at learning rate ``lr``; returns (loss, the loss terms)."""
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=config.bf16):
+        loss, logs = task.loss(indices, _generator(config.seed, step, 11))
+    optimizer.zero_grad(set_to_none=True)
+    loss.float().backward()
+    if config.grad_clip:
+        nn.utils.clip_grad_norm_(params, config.grad_clip)
+    optimizer.step()
+    return float(loss.detach()), logs
+
+
+def _validate(task: Task) -> dict[str, float]:
+    """The task's validation metrics, its networks in eval mode meanwhile."""
+    for module in task.trainable.values():
+        module.eval()
+    with torch.inference_mode():
+        metrics = task.validate()
+    for module in task.trainable.values():
+        module.train()
+    return metrics
+
+
+def _append_row(csv_path: Path, row: dict[str, Any]) -> None:
+    new = not csv_path.is_file()
+    with csv_path.open("a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(row))
+        if new:
+            writer.writeheader()
+        writer.writerow(row)
+
+
 def train(
     task: Task,
     config: TrainConfig,
@@ -149,14 +194,8 @@ def train(
     optimizer = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
     steps_per_epoch = task.num_items // config.batch_size
     total = steps_per_epoch * config.epochs
-    step, wall_before, running = 0, 0.0, None
     ckpt = out / CHECKPOINT_DIR
-    if resume and (ckpt / "state.json").is_file():
-        scalars = load_checkpoint(ckpt, task, optimizer)
-        step, wall_before, running = scalars["step"], scalars["wall_time_s"], scalars.get("running_loss")
-        log(f"resumed from {ckpt} at step {step}/{total}")
-    elif resume:
-        log(f"nothing to resume in {ckpt}; starting from scratch")
+    step, wall_before, running = _resume(ckpt, task, optimizer, log, total) if resume else (0, 0.0, None)
     csv_path = out / METRICS_CSV
     start = time.time()
     stop = total if config.max_steps is None else min(total, config.max_steps)
@@ -167,13 +206,9 @@ def train(
         bar = tqdm(total=stop, initial=step, dynamic_ncols=True, mininterval=1.0 if sys.stderr.isatty() else 30.0)
 
     def scalars_now() -> dict[str, Any]:
-        return {
-            "step": step,
-            "epoch": step // max(steps_per_epoch, 1),
-            "wall_time_s": wall_before + time.time() - start,
-            "running_loss": running,
-            "config": dataclasses.asdict(config),
-        }
+        wall = wall_before + time.time() - start
+        return {"step": step, "epoch": step // max(steps_per_epoch, 1), "wall_time_s": wall,
+                "running_loss": running, "config": dataclasses.asdict(config)}  # fmt: skip
 
     for module in task.trainable.values():
         module.train()
@@ -182,17 +217,8 @@ def train(
         order = epoch_order(config.seed, epoch, task.num_items)
         indices = order[within * config.batch_size : (within + 1) * config.batch_size]
         lr = cosine_lr(step, total, config.lr, config.lr_min)
-        for group in optimizer.param_groups:
-            group["lr"] = lr
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=config.bf16):
-            loss, logs = task.loss(indices, _generator(config.seed, step, 11))
-        optimizer.zero_grad(set_to_none=True)
-        loss.float().backward()
-        if config.grad_clip:
-            nn.utils.clip_grad_norm_(params, config.grad_clip)
-        optimizer.step()
+        value, logs = _optimisation_step(task, optimizer, params, config, indices, lr, step)
         step += 1
-        value = float(loss.detach())
         running = value if running is None or not math.isfinite(running) else 0.98 * running + 0.02 * value
         if bar is not None:
             bar.update(1)
@@ -200,27 +226,9 @@ def train(
         if step % config.checkpoint_every == 0 or step == stop:
             save_checkpoint(ckpt, task, optimizer, scalars_now())
         if step % steps_per_epoch == 0 or step == stop:
-            for module in task.trainable.values():
-                module.eval()
-            with torch.inference_mode():
-                metrics = task.validate()
-            for module in task.trainable.values():
-                module.train()
-            row = {
-                "epoch": step / steps_per_epoch,
-                "step": step,
-                "lr": lr,
-                "train_loss": running,
-                "wall_time_s": round(wall_before + time.time() - start, 1),
-                **logs,
-                **metrics,
-            }
-            new = not csv_path.is_file()
-            with csv_path.open("a", newline="") as f:
-                writer = csv.DictWriter(f, fieldnames=list(row))
-                if new:
-                    writer.writeheader()
-                writer.writerow(row)
+            row = {"epoch": step / steps_per_epoch, "step": step, "lr": lr, "train_loss": running,
+                   "wall_time_s": round(wall_before + time.time() - start, 1), **logs, **_validate(task)}  # fmt: skip
+            _append_row(csv_path, row)
             log(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()))
             if on_epoch_end is not None:
                 on_epoch_end(step, row)
