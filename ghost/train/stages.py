@@ -454,33 +454,18 @@ NEEDS = {
 
 
 def make_task(args, train_cache, val_cache) -> StageTask:
-    runs = {
-        "backbone": args.backbone,
-        "transdino": args.backbone,
-        "transdecomp": args.transdecomp_run,
-        "dafnet": args.dafnet_run,
-    }
-    if args.stage == "transdino":
-        need = ("backbone",) if args.backbone else ()
-    else:
-        need = NEEDS[args.stage][1 if args.inputs == "predicted" else 0]
-    upstream = {}
-    for name in need:
-        run = runs[name]
-        if run is None:
-            flag = "--backbone" if name in ("backbone", "transdino") else f"--{name}-run"
-            raise ValueError(f"ghost train {args.stage} needs a trained {name}: pass {flag} RUN_FOLDER")
-        upstream[name] = load_backbone_arg(run) if name == "backbone" else load_run_stage(run, name)[0]
+    """The training task ``ghost train STAGE`` describes (``args``: its parsed options), its upstream
+    runs loaded and, with ``--init``, its weights."""
+    upstream = _load_upstream(args)
     overrides = dict(args.config or [])
+    init_config = None
     if args.init is not None:
         # Fine-tuning keeps the architecture it starts from; --config still changes a field on top.
-        # The backbone's fields come from the backbone trained on (see below).
-        init_config = read_run_stage_info(args.init, args.stage)["config"]  # its weights are loaded below
+        # The backbone's fields come from the backbone trained on (see _load_init).
+        init_config = read_run_stage_info(args.init, args.stage)["config"]
         fixed = backbone_fields(args.stage, 0)
-        overrides = {
-            **{k: v for k, v in init_config.items() if k not in INIT_ONLY_FIELDS and k not in fixed},
-            **overrides,
-        }
+        kept = {k: v for k, v in init_config.items() if k not in INIT_ONLY_FIELDS and k not in fixed}
+        overrides = {**kept, **overrides}
     kwargs = dict(
         upstream=upstream,
         inputs=args.inputs,
@@ -499,23 +484,49 @@ def make_task(args, train_cache, val_cache) -> StageTask:
         kwargs["background_negatives"] = args.background_negatives
         kwargs["blur_sigma"] = args.blur_sigma
     task = TASKS[args.stage](train_cache, val_cache, args.resolution, **kwargs)
-    if args.init is not None:
-        keep_init = [
-            block
-            for field, block in GROWN_BLOCKS.get(args.stage, {}).items()
-            if overrides.get(field) and not init_config.get(field)
-        ]
-        # Onto another backbone: the blocks that read its features start afresh.
-        new_config = dataclasses.asdict(task.net.config)
-        if any(_as_list(init_config.get(k)) != _as_list(new_config[k]) for k in backbone_fields(args.stage, 0)):
-            keep_init += DINO_READERS[args.stage]
-        for name, module in task.trainable.items():
-            load_module(
-                module, args.init / f"{name}.safetensors", keep_init=tuple(keep_init) if name == args.stage else ()
-            )
-        if args.stage == "transdino" and not task.frozen_backbone and (args.init / "backbone.safetensors").is_file():
-            load_module(task.backbone, args.init / "backbone.safetensors")
+    if init_config is not None:
+        _load_init(task, args.stage, args.init, init_config, overrides)
     return task
+
+
+def _load_upstream(args) -> dict[str, nn.Module]:
+    """The frozen modules the stage reads: the backbone and the earlier stages' runs it needs."""
+    runs = {
+        "backbone": args.backbone,
+        "transdino": args.backbone,
+        "transdecomp": args.transdecomp_run,
+        "dafnet": args.dafnet_run,
+    }
+    if args.stage == "transdino":
+        need = ("backbone",) if args.backbone else ()
+    else:
+        need = NEEDS[args.stage][1 if args.inputs == "predicted" else 0]
+    upstream = {}
+    for name in need:
+        run = runs[name]
+        if run is None:
+            flag = "--backbone" if name in ("backbone", "transdino") else f"--{name}-run"
+            raise ValueError(f"ghost train {args.stage} needs a trained {name}: pass {flag} RUN_FOLDER")
+        upstream[name] = load_backbone_arg(run) if name == "backbone" else load_run_stage(run, name)[0]
+    return upstream
+
+
+def _load_init(task: StageTask, stage: str, init: Path, init_config: dict, overrides: dict) -> None:
+    """``--init``: the weights of ``init`` into the task's networks. Blocks added by ``overrides``
+    (GROWN_BLOCKS) keep their initialisation, and so do the blocks that read the backbone when the
+    task trains on another backbone than ``init`` did (DINO_READERS)."""
+    keep_init = [
+        block
+        for field, block in GROWN_BLOCKS.get(stage, {}).items()
+        if overrides.get(field) and not init_config.get(field)
+    ]
+    new_config = dataclasses.asdict(task.net.config)
+    if any(_as_list(init_config.get(k)) != _as_list(new_config[k]) for k in backbone_fields(stage, 0)):
+        keep_init += DINO_READERS[stage]
+    for name, module in task.trainable.items():
+        load_module(module, init / f"{name}.safetensors", keep_init=tuple(keep_init) if name == stage else ())
+    if stage == "transdino" and not task.frozen_backbone and (init / "backbone.safetensors").is_file():
+        load_module(task.backbone, init / "backbone.safetensors")
 
 
 def _as_list(value: Any) -> Any:
