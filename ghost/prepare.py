@@ -96,7 +96,6 @@ def prepare(
     from tqdm import tqdm
 
     from ghost.data import open_dataset
-    from ghost.evaluate import ABLATIONS
 
     frames = open_dataset(data)
     count = len(frames) if limit is None else min(limit, len(frames))
@@ -109,33 +108,10 @@ def prepare(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
 
-    entries = []
-    for index in tqdm(range(count), desc="ghost prepare", unit="frame", disable=not progress, file=sys.stderr):
-        sample = frames[index]
-        layers = pipeline(sample.rgb)
-        images = {"raw": sample.rgb, "ghost": layers.composite}
-        if ablate:
-            images.update({row: pipeline(sample.rgb, skip=skip).composite for row, skip in ABLATIONS.items()})
-        if sample.opaque_rgb is not None:
-            images["opaque"] = sample.opaque_rgb
-        for variant, image in images.items():
-            _write_rgb(image_path(out, sample.name, variant), image)
-            # Depth left from an earlier run answers another image now: remove it rather than score it.
-            for suffix in DEPTH_SUFFIXES:
-                (out / f"{depth_stem(sample.name, variant)}{suffix}").unlink(missing_ok=True)
-        _write_mask(out / sample.name / MASK_NAME, layers.mask)
-        h, w = sample.rgb.shape[:2]
-        entries.append(
-            {
-                "name": sample.name,
-                "height": int(h),
-                "width": int(w),
-                "K": None if sample.K is None else np.asarray(sample.K, dtype=float).tolist(),
-                "images": {v: image_path(out, sample.name, v).relative_to(out).as_posix() for v in images},
-                "depth": {v: depth_stem(sample.name, v) for v in images},
-                "mask": f"{sample.name}/{MASK_NAME}",
-            }
-        )
+    entries = [
+        _prepare_frame(frames[index], pipeline, out, ablate)
+        for index in tqdm(range(count), desc="ghost prepare", unit="frame", disable=not progress, file=sys.stderr)
+    ]
     manifest = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -154,6 +130,34 @@ def prepare(
     }
     write_manifest(out, manifest)
     return manifest
+
+
+def _prepare_frame(sample: Any, pipeline: Any, out: Path, ablate: bool) -> dict[str, Any]:
+    """Write one frame's images and GHOST mask; returns its manifest entry."""
+    from ghost.evaluate import ABLATIONS
+
+    layers = pipeline(sample.rgb)
+    images = {"raw": sample.rgb, "ghost": layers.composite}
+    if ablate:
+        images.update({row: pipeline(sample.rgb, skip=skip).composite for row, skip in ABLATIONS.items()})
+    if sample.opaque_rgb is not None:
+        images["opaque"] = sample.opaque_rgb
+    for variant, image in images.items():
+        _write_rgb(image_path(out, sample.name, variant), image)
+        # Depth left from an earlier run answers another image now: remove it rather than score it.
+        for suffix in DEPTH_SUFFIXES:
+            (out / f"{depth_stem(sample.name, variant)}{suffix}").unlink(missing_ok=True)
+    _write_mask(out / sample.name / MASK_NAME, layers.mask)
+    h, w = sample.rgb.shape[:2]
+    return {
+        "name": sample.name,
+        "height": int(h),
+        "width": int(w),
+        "K": None if sample.K is None else np.asarray(sample.K, dtype=float).tolist(),
+        "images": {v: image_path(out, sample.name, v).relative_to(out).as_posix() for v in images},
+        "depth": {v: depth_stem(sample.name, v) for v in images},
+        "mask": f"{sample.name}/{MASK_NAME}",
+    }
 
 
 def write_manifest(out: Path, manifest: dict[str, Any]) -> Path:
