@@ -59,6 +59,29 @@ def _seconds(timings: dict[str, float]) -> str:
     return " · ".join(f"{STAGE_LABELS.get(k, k)} {v:.2f} s" for k, v in timings.items())
 
 
+class RunNotice:
+    """A run's notification and the progress bar while it waits in the model queue and runs."""
+
+    def __init__(self, client: viser.ClientHandle, progress_bar: viser.GuiProgressBarHandle) -> None:
+        self.note = client.add_notification("Queued", "Waiting for the model…", loading=True, with_close_button=False)
+        self.progress_bar = progress_bar
+        progress_bar.value = 0.0
+        self.started = 0.0  # perf_counter() when the queue started the run; 0 until then
+
+    def on_position(self, ahead: int) -> None:
+        if ahead > 0:
+            self.note.title = "Waiting for the model"
+            self.note.body = f"{ahead} run{'s' if ahead > 1 else ''} from other tabs ahead of yours."
+        else:
+            self.note.title, self.note.body = "Running", "Starting…"
+
+    def on_progress(self, stage: str, done: dict[str, float]) -> None:
+        self.note.title = f"Running: {stage}"
+        self.note.body = _seconds(done) or "…"
+        step = STEP_OF.get(stage, len(done))
+        self.progress_bar.value = 100.0 * min(step, len(EXPECTED_STAGES)) / (len(EXPECTED_STAGES) + 1)
+
+
 class Tab:
     """One browser tab: its GUI (``panels``), its state, its scene nodes and its rerun recording."""
 
@@ -267,61 +290,47 @@ class Tab:
             if self._queued:
                 return None  # the waiting run will read this input when it starts
             self._queued = True
-        note = self.client.add_notification("Queued", "Waiting for the model…", loading=True, with_close_button=False)
-        progress_bar = self.panels.input.progress
-        progress_bar.value = 0.0
-        started = [0.0]
-
-        def on_position(ahead: int) -> None:
-            if ahead > 0:
-                note.title = "Waiting for the model"
-                note.body = f"{ahead} run{'s' if ahead > 1 else ''} from other tabs ahead of yours."
-            else:
-                note.title, note.body = "Running", "Starting…"
-
-        def on_progress(stage: str, done: dict[str, float]) -> None:
-            note.title = f"Running: {stage}"
-            note.body = _seconds(done) or "…"
-            step = STEP_OF.get(stage, len(done))
-            progress_bar.value = 100.0 * min(step, len(EXPECTED_STAGES)) / (len(EXPECTED_STAGES) + 1)
-
-        def job() -> RunResult:
-            with self.state.lock:
-                self._queued = False
-                if self.state.closed:
-                    raise CancelledError()
-                sample, options, cache = self.state.sample, self.state.options, self.state.cache
-                self.state.runs += 1
-                index = self.state.runs
-            started[0] = time.perf_counter()
-            return self.app.engine.compute(sample, options, cache, index=index, progress=on_progress)
-
+        notice = RunNotice(self.client, self.panels.input.progress)
         try:
-            future = self.app.queue.submit(job, owner=self, on_position=on_position)
+            future = self.app.queue.submit(
+                functools.partial(self._run_job, notice), owner=self, on_position=notice.on_position
+            )
         except Exception:
             with self.state.lock:
                 self._queued = False
-            note.remove()
+            notice.note.remove()
             raise
         try:
             result = future.result()
         except CancelledError:
-            note.remove()
+            notice.note.remove()
             return None
         except Exception as error:  # noqa: BLE001 - the tab reports it and keeps its last good run
             log.exception("tab %s: run failed", self.state.tab_id)
-            self._fail(note, f"{type(error).__name__}: {error}")
+            self._fail(notice.note, f"{type(error).__name__}: {error}")
             return None
         timings = dict(extra or {})
-        if started[0]:
-            timings["queue"] = max(0.0, started[0] - t0 - sum(timings.values()))
+        if notice.started:
+            timings["queue"] = max(0.0, notice.started - t0 - sum(timings.values()))
         try:
-            self.show(result, note=note, t0=t0, timings=timings)
+            self.show(result, note=notice.note, t0=t0, timings=timings)
         except Exception as error:  # noqa: BLE001 - drawing failed: the spinner and the bar end, the tab goes on
             log.exception("tab %s: showing run %d failed", self.state.tab_id, result.index)
-            self._fail(note, f"{type(error).__name__}: {error}")
+            self._fail(notice.note, f"{type(error).__name__}: {error}")
             return None
         return result
+
+    def _run_job(self, notice: RunNotice) -> RunResult:
+        """One run on the model queue's thread, of the input the tab holds when the run starts."""
+        with self.state.lock:
+            self._queued = False
+            if self.state.closed:
+                raise CancelledError()
+            sample, options, cache = self.state.sample, self.state.options, self.state.cache
+            self.state.runs += 1
+            index = self.state.runs
+        notice.started = time.perf_counter()
+        return self.app.engine.compute(sample, options, cache, index=index, progress=notice.on_progress)
 
     def _fail(self, note: Any, message: str) -> None:
         """End a run's notification and progress bar on an error, one line in the tab."""
@@ -363,6 +372,31 @@ class Tab:
             total = time.perf_counter() - t0 if t0 is not None else None
             if not self._camera_set and self._camera_ready():
                 self.reset_camera()
+        self._panels_and_recording(result, clouds, cloud_notes, drawn, timings)
+        if total is not None:
+            self.last_timing = {"to_clouds": total, **timings}
+        h, w = result.layers.input_size
+        log.info(
+            "tab %s showed run %d (%dx%d): %s",
+            self.state.tab_id,
+            result.index,
+            w,
+            h,
+            json.dumps({k: round(v, 4) for k, v in (self.last_timing if total is not None else timings).items()}),
+        )
+        self._done(note, total, timings)
+        with self.shown:
+            self.shown.notify_all()
+
+    def _panels_and_recording(
+        self,
+        result: RunResult,
+        clouds: dict[str, Cloud],
+        cloud_notes: list[str],
+        drawn: dict[str, int],
+        timings: dict[str, float],
+    ) -> None:
+        """The panels (unless a newer run owns them) and the run's entry in the tab's recording."""
         with self._panel_lock:
             if self.state.result is result:  # else a newer run was drawn meanwhile and owns the panels
                 start = time.perf_counter()
@@ -381,25 +415,15 @@ class Tab:
                     seconds=None,
                 )
             timings["rerun"] = time.perf_counter() - start
-        if total is not None:
-            self.last_timing = {"to_clouds": total, **timings}
-        h, w = result.layers.input_size
-        log.info(
-            "tab %s showed run %d (%dx%d): %s",
-            self.state.tab_id,
-            result.index,
-            w,
-            h,
-            json.dumps({k: round(v, 4) for k, v in (self.last_timing if total is not None else timings).items()}),
-        )
+
+    def _done(self, note: Any, total: float | None, timings: dict[str, float]) -> None:
+        """The progress bar full and the run's notification turned into its timings."""
         self.panels.input.progress.value = 100.0
         if note is not None:
             head = f"Clouds in {total:.2f} s" if total is not None else "Done"
             note.title = f"Done: {head}"
             note.body = _seconds({k: v for k, v in timings.items() if v >= 0.0005})
             note.loading, note.with_close_button, note.auto_close_seconds = False, True, 8.0
-        with self.shown:
-            self.shown.notify_all()
 
     def _update_panels(self, result: RunResult, cloud_notes: list[str], drawn: dict[str, int]) -> None:
         p = self.panels
