@@ -112,6 +112,13 @@ def prepare(
         _prepare_frame(frames[index], pipeline, out, ablate)
         for index in tqdm(range(count), desc="ghost prepare", unit="frame", disable=not progress, file=sys.stderr)
     ]
+    manifest = _manifest(data, weights, pipeline, ablate, entries)
+    write_manifest(out, manifest)
+    return manifest
+
+
+def _manifest(data: str | Path, weights: Path | None, pipeline: Any, ablate: bool, entries: list) -> dict[str, Any]:
+    """The prepared folder's manifest.json: where the images came from, and what to write beside them."""
     manifest = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -128,7 +135,6 @@ def prepare(
         ),
         "frames": entries,
     }
-    write_manifest(out, manifest)
     return manifest
 
 
