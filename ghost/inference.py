@@ -92,9 +92,10 @@ def compile_for_inference(module: nn.Module) -> nn.Module:
     """``torch.compile`` a prepared module for repeated inference at one input size.
 
     Inductor's ``freezing`` treats the weights as constants (folded, pre-packed for oneDNN), which is
-    right here: a pipeline's weights never change after loading; it made TransDINO 27 -> 19 ms on
-    top of compiling. It is switched on around each call, where the compilation happens, because
-    ``torch.compile(options={"freezing": True})`` did not apply it (measured, torch 2.13) and setting
+    right here: a pipeline's weights never change after loading, and pre-packed weights make the
+    convolutions faster than compiling alone. It is switched on around each call, where the
+    compilation happens, because ``torch.compile(options={"freezing": True})`` does not apply it
+    (torch 2.13) and setting
     it globally would change every other compile in the process. ``dynamic=False`` because a
     pipeline always runs its networks at one model size; a new size compiles again. Needs a C++
     compiler at run time (Inductor generates C++ for the CPU). Returns the compiled wrapper; the

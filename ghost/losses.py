@@ -593,9 +593,8 @@ class GeoSemTransNetLossWeights:
 
     * ``opaque`` = 0.0: weight of :func:`opaque_supervision_loss` (0 = the paper's objective). Where
       both are on, it competes with L_sfs, which pins the texture's luma to the shading of a light
-      that is not the scene's: at 10 the network kept L_sfs's luma and moved only its colour towards
-      the painted coat (purple and green coats); at 30 the coat is grey and shaded as in the scene
-      (docs/experiments.md, GHOST-lite v3.3).
+      that is not the scene's, so the weight decides which of the two the texture follows (the
+      embedded weights' choice and why: their model card and docs/experiments.md).
     * ``light``: direction l of Eq. (16), see :func:`lambertian_shading` (a list after JSON is fine).
     * ``band_px``: width of the ring of :func:`boundary_loss` (None = all pixels outside the mask).
     """

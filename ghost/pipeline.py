@@ -75,7 +75,7 @@ def _resize(tensor: torch.Tensor, size: tuple[int, int], mode: str = "bilinear")
 
 def _unit(normals: torch.Tensor) -> torch.Tensor:
     """(1, 3, H, W) -> unit vectors, zeros staying zero. Written out: torch's normalize, a reduction
-    over the 3-channel axis, is some 30 times slower on CPU (170 ms at 1280x720)."""
+    over the 3-channel axis, is many times slower on CPU at photo sizes."""
     x, y, z = normals.float().unbind(dim=1)
     norm = (x * x + y * y + z * z).sqrt().unsqueeze(1)
     return normals.float() / norm.clamp_min(1e-12)
@@ -250,8 +250,8 @@ class GhostPipeline:
         prob = torch.sigmoid(self.networks["transdino"](image, features).float())
         if self.mirror_mask:
             # Glass looks the same in a mirror, so TransDINO's two answers are two samples of one
-            # prediction; averaging them removes part of its variance (+1.3 points of val mIoU for
-            # GHOST-lite v3, at twice TransDINO's cost).
+            # prediction; averaging them removes part of its variance, at twice TransDINO's cost
+            # (what it gives GHOST-lite: docs/experiments.md).
             mirrored = image.flip(-1)
             prob = (
                 prob + torch.sigmoid(self.networks["transdino"](mirrored, self.backbone(mirrored)).float()).flip(-1)

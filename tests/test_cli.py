@@ -91,3 +91,18 @@ def test_wrong_size_mask_and_missing_weights(weights, tmp_path):
     result = ghost("run", image, "--weights", tmp_path / "nope", "--out", tmp_path / "out")
     assert result.returncode == 2
     assert result.stderr.strip().count("\n") == 0 and "does not exist" in result.stderr
+
+
+def test_the_readme_python_example_runs_and_writes_the_glass_cloud(tmp_path, monkeypatch):
+    """The README's Python example, as a user would paste it, from the repository root."""
+    import re
+    from pathlib import Path
+
+    import trimesh
+
+    root = Path(__file__).resolve().parents[1]
+    (code,) = re.findall(r"```python\n(.*?)```", (root / "README.md").read_text(), flags=re.S)
+    monkeypatch.chdir(root)
+    exec(compile(code.replace('"glass.ply"', repr(str(tmp_path / "glass.ply"))), "README.md", "exec"), {})
+    cloud = trimesh.load(tmp_path / "glass.ply")
+    assert len(cloud.vertices) > 1000 and np.isfinite(cloud.vertices).all()

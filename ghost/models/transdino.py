@@ -104,8 +104,8 @@ class TransDINOConfig:
     def preset(cls, size: Literal["lite", "full"], dino_dim: int) -> TransDINOConfig:
         """``full``: ResNet-34 (the paper's encoder) and a decoder of two conv + BN blocks per stage
         ending at stride 2, whose logits are upsampled bilinearly. The paper gives no decoder widths;
-        a sixth, full-resolution block adds 4 ms to a pipeline held to 0.15 s on a 2-core CPU
-        (benchmarks/pipeline_speed.py) and little to a mask that is thresholded anyway.
+        a sixth, full-resolution block would cost a pipeline held to 0.15 s on a 2-core CPU
+        (benchmarks/pipeline_speed.py) and add little to a mask that is thresholded anyway.
 
         ``lite``: the same architecture on a 4-stage, one-block-per-stage ResNet with widths
         (16, 32, 48, 64), a depthwise H and a decoder ending at stride 2, for a 2-core CPU.
