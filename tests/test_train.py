@@ -175,13 +175,14 @@ def test_mono_fine_tuning_takes_the_architecture_of_the_weights_it_starts_from(f
         assert torch.equal(task.model.state_dict()[name], tensor), name
 
 
-def _fine_tune_shipped_transdino_args(size, config=None):
-    """`ghost train transdino`'s parsed arguments for `--backbone W --init W` with W the shipped weights."""
+def _fine_tune_shipped_transdino_args(size, config=None, **changes):
+    """`ghost train transdino`'s parsed arguments for `--backbone W --init W` with W the shipped weights
+    (``changes``: other options, another stage's included)."""
     import argparse
 
     from ghost.checkpoint import DEFAULT_WEIGHTS_DIR
 
-    return argparse.Namespace(
+    options = dict(
         stage="transdino",
         backbone=DEFAULT_WEIGHTS_DIR,
         init=DEFAULT_WEIGHTS_DIR,
@@ -200,6 +201,7 @@ def _fine_tune_shipped_transdino_args(size, config=None):
         camera=False,
         max_aspect=None,
     )
+    return argparse.Namespace(**{**options, **changes})
 
 
 def test_transdino_fine_tunes_from_the_shipped_weights_directory():
@@ -356,28 +358,14 @@ def test_average_runs_is_the_mean_of_their_weights(frames, tmp_path):
 
 def _stage_on_imagenet_backbone_args(stage, backbone_file, size):
     """`ghost train STAGE --backbone FILE --init W --transdecomp-run W` with W the shipped weights."""
-    import argparse
-
     from ghost.checkpoint import DEFAULT_WEIGHTS_DIR
 
-    return argparse.Namespace(
+    return _fine_tune_shipped_transdino_args(
+        size,
         stage=stage,
         backbone=backbone_file,
-        init=DEFAULT_WEIGHTS_DIR,
         transdecomp_run=DEFAULT_WEIGHTS_DIR,
-        dafnet_run=None,
-        inputs="gt",
-        val_limit=None,
-        size="lite",
-        config=None,
         min_crop=0.75,
-        bce_weight=1.0,
-        resolution=size,
-        background_negatives=0.0,
-        blur_sigma=0.0,
-        denoise=0.0,
-        camera=False,
-        max_aspect=None,
         opaque_weight=30.0,
     )
 
