@@ -34,6 +34,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from ghost.models.blocks import unit_vectors
+
 # ITU-R BT.601 luma weights (R, G, B).
 BT601 = (0.299, 0.587, 0.114)
 _NORMAL_EPS = 1e-6
@@ -81,7 +83,7 @@ def _pair_mean(values: torch.Tensor, pair_mask: torch.Tensor | None) -> torch.Te
 
 
 def _unit(normal: torch.Tensor) -> torch.Tensor:
-    return F.normalize(normal, dim=1, eps=_NORMAL_EPS)
+    return unit_vectors(normal, eps=_NORMAL_EPS)
 
 
 def _check_weights(obj: object) -> None:

@@ -36,6 +36,7 @@ from ghost.checkpoint import Manifest, default_weights_dir, load_stages
 from ghost.data.io import to_unit_float
 from ghost.inference import compile_for_inference, prepare_for_inference
 from ghost.layers import GhostLayers, Override
+from ghost.models.blocks import unit_vectors
 
 MODEL_SIZE = (256, 256)
 SKIPPABLE = frozenset({"transdecomp", "dafnet"})
@@ -74,11 +75,8 @@ def _resize(tensor: torch.Tensor, size: tuple[int, int], mode: str = "bilinear")
 
 
 def _unit(normals: torch.Tensor) -> torch.Tensor:
-    """(1, 3, H, W) -> unit vectors, zeros staying zero. Written out: torch's normalize, a reduction
-    over the 3-channel axis, is many times slower on CPU at photo sizes."""
-    x, y, z = normals.float().unbind(dim=1)
-    norm = (x * x + y * y + z * z).sqrt().unsqueeze(1)
-    return normals.float() / norm.clamp_min(1e-12)
+    """(1, 3, H, W) -> unit vectors, zeros staying zero."""
+    return unit_vectors(normals.float(), eps=1e-12)
 
 
 @dataclass

@@ -138,7 +138,7 @@ def test_bf16_autocast(lite: DAFNet) -> None:
 
 def test_rejects_mismatched_inputs(lite: DAFNet) -> None:
     rgb, mask, alpha, fg, dino = _inputs(1, 64, 64, 32)
-    with pytest.raises(ValueError, match="dim 64"):
+    with pytest.raises(ValueError, match=r"widths \(64, 64, 64, 64\); got widths \(32, 32, 32, 32\)"):
         lite(rgb, mask, alpha, fg, dino)
     with pytest.raises(ValueError, match="divisible by 16"):
         lite(*_inputs(1, 72, 64, 64)[:4], dino)

@@ -56,6 +56,7 @@ WEIGHTS_SOURCE = (
     "DA3MONO-LARGE or DA3NESTED-GIANT-LARGE (the folder with config.json and model.safetensors)"
 )
 PATCH = 14
+# ImageNet statistics as DA3 normalises with them (ghost.backbones has them too, behind torch).
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
 METRIC_SCALE = 300.0  # da3metric: metres = focal_px * depth / 300 (depth_anything_3.utils.alignment)

@@ -30,14 +30,12 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from ghost.backbones import efficientnet_lite_encoder, efficientnet_lite_pyramid_channels
+from ghost.backbones import IMAGENET_MEAN, IMAGENET_STD, efficientnet_lite_encoder, efficientnet_lite_pyramid_channels
 from ghost.downstream.base import DepthPrediction
 from ghost.downstream.common import check_rgb
 
 FORMAT_VERSION = 1
 DEFAULT_WEIGHTS_DIR = Path(__file__).resolve().parent.parent.parent / "assets" / "weights" / "mono-lite"
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 @dataclass

@@ -7,6 +7,7 @@ lives in that network's file.
 from __future__ import annotations
 
 import torch
+from torch import nn
 
 
 def sincos_position_embedding_2d(
@@ -44,3 +45,27 @@ def sincos_position_embedding_2d(
     angle_x = grid_x.reshape(-1, 1) * omega
     embedding = torch.cat([angle_y.sin(), angle_y.cos(), angle_x.sin(), angle_x.cos()], dim=1)
     return embedding.to(dtype)
+
+
+def conv_bn_relu(c_in: int, c_out: int, kernel: int = 3, stride: int = 1, groups: int = 1) -> nn.Sequential:
+    """A same-padded convolution (no bias), BatchNorm and ReLU."""
+    return nn.Sequential(
+        nn.Conv2d(c_in, c_out, kernel, stride=stride, padding=kernel // 2, groups=groups, bias=False),
+        nn.BatchNorm2d(c_out),
+        nn.ReLU(inplace=True),
+    )
+
+
+def unit_vectors(raw: torch.Tensor, *, eps: float, fallback: tuple[float, float, float] | None = None) -> torch.Tensor:
+    """(B, 3, H, W) -> unit vectors along the channel axis, ``raw / max(|raw|, eps)``; where
+    ``|raw| <= eps`` the ``fallback`` direction when one is given (else the tiny vector stays tiny).
+
+    Written out: torch's ``normalize``, a reduction over a 3-element channel axis, is several times
+    slower on CPU at photo sizes.
+    """
+    x, y, z = raw.unbind(dim=1)
+    norm = (x * x + y * y + z * z).sqrt().unsqueeze(1)
+    unit = raw / norm.clamp_min(eps)
+    if fallback is None:
+        return unit
+    return torch.where(norm > eps, unit, raw.new_tensor(fallback).view(1, 3, 1, 1).expand_as(raw))

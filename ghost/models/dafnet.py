@@ -46,6 +46,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ghost.backbones import PATCH_SIZE, DinoFeatures
+from ghost.models.blocks import conv_bn_relu, unit_vectors
 
 # A surface facing the camera in the OpenCV frame; also the answer where the raw normal vanishes.
 FACING_CAMERA = (0.0, 0.0, -1.0)
@@ -92,14 +93,6 @@ class DAFNetConfig:
         raise ValueError(f"unknown DAF-Net preset {size!r}; expected 'lite' or 'full'")
 
 
-def _conv_bn_relu(c_in: int, c_out: int, kernel_size: int = 3, stride: int = 1, groups: int = 1) -> nn.Sequential:
-    return nn.Sequential(
-        nn.Conv2d(c_in, c_out, kernel_size, stride, kernel_size // 2, groups=groups, bias=False),
-        nn.BatchNorm2d(c_out),
-        nn.ReLU(inplace=True),
-    )
-
-
 class _ResidualBlock(nn.Module):
     """A ResNet basic block, or its depthwise-separable cousin (MobileNet style) when ``separable``."""
 
@@ -107,13 +100,13 @@ class _ResidualBlock(nn.Module):
         super().__init__()
         if separable:
             self.body = nn.Sequential(
-                _conv_bn_relu(channels, channels, 3, groups=channels),
+                conv_bn_relu(channels, channels, 3, groups=channels),
                 nn.Conv2d(channels, channels, 1, bias=False),
                 nn.BatchNorm2d(channels),
             )
         else:
             self.body = nn.Sequential(
-                _conv_bn_relu(channels, channels, 3),
+                conv_bn_relu(channels, channels, 3),
                 nn.Conv2d(channels, channels, 3, padding=1, bias=False),
                 nn.BatchNorm2d(channels),
             )
@@ -126,11 +119,11 @@ def _fusion_conv(c_in: int, c_out: int, *, separable: bool) -> nn.Sequential:
     """``F_conv`` of Eq. (11): mixes the concatenated semantic and spatial channels."""
     if separable:
         return nn.Sequential(
-            _conv_bn_relu(c_in, c_out, 1),
-            _conv_bn_relu(c_out, c_out, 3, groups=c_out),
-            _conv_bn_relu(c_out, c_out, 1),
+            conv_bn_relu(c_in, c_out, 1),
+            conv_bn_relu(c_out, c_out, 3, groups=c_out),
+            conv_bn_relu(c_out, c_out, 1),
         )
-    return nn.Sequential(_conv_bn_relu(c_in, c_out, 3), _conv_bn_relu(c_out, c_out, 3))
+    return nn.Sequential(conv_bn_relu(c_in, c_out, 3), conv_bn_relu(c_out, c_out, 3))
 
 
 class SqueezeExcitation(nn.Module):
@@ -190,7 +183,7 @@ class MMSA(nn.Module):
             raise ValueError(f"MMSA has four levels; got widths={widths}, blocks={blocks}")
         stages, c_in = [], in_channels
         for width, depth in zip(widths, blocks):
-            layers = [_conv_bn_relu(c_in, width, 3, stride=2)]
+            layers = [conv_bn_relu(c_in, width, 3, stride=2)]
             layers += [_ResidualBlock(width, separable=separable) for _ in range(depth)]
             stages.append(nn.Sequential(*layers))
             c_in = width
@@ -222,11 +215,7 @@ class _DinoProjection(nn.Module):
 
 def unit_normal(raw: torch.Tensor, *, eps: float = 1e-6) -> torch.Tensor:
     """(B, 3, H, W) -> unit vectors; where ``raw`` (nearly) vanishes, :data:`FACING_CAMERA`."""
-    x, y, z = raw.unbind(dim=1)
-    # Written out: a reduction over a 3-element channel axis is several times slower on CPU.
-    norm = (x * x + y * y + z * z).sqrt().unsqueeze(1)
-    fallback = raw.new_tensor(FACING_CAMERA).view(1, 3, 1, 1).expand_as(raw)
-    return torch.where(norm > eps, raw / norm.clamp_min(eps), fallback)
+    return unit_vectors(raw, eps=eps, fallback=FACING_CAMERA)
 
 
 class DAFNet(nn.Module):

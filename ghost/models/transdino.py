@@ -36,7 +36,7 @@ from ghost.backbones import (
     efficientnet_lite_encoder,
     efficientnet_lite_pyramid_channels,
 )
-from ghost.models.blocks import sincos_position_embedding_2d
+from ghost.models.blocks import conv_bn_relu, sincos_position_embedding_2d
 
 
 @dataclass
@@ -139,14 +139,6 @@ class TransDINOConfig:
         return efficientnet_lite_pyramid_channels(self.rgb_encoder)
 
 
-def _conv_bn_relu(c_in: int, c_out: int, kernel: int = 3, stride: int = 1, groups: int = 1) -> nn.Sequential:
-    return nn.Sequential(
-        nn.Conv2d(c_in, c_out, kernel, stride=stride, padding=kernel // 2, groups=groups, bias=False),
-        nn.BatchNorm2d(c_out),
-        nn.ReLU(inplace=True),
-    )
-
-
 def build_resnet(config: TransDINOConfig) -> nn.Module:
     """The RGB stream: a transformers ``ResNetModel``, random or from ``config.resnet_weights``.
 
@@ -200,7 +192,7 @@ class SemanticEncoder(nn.Module):
 
     def __init__(self, dino_dim: int, channels: int) -> None:
         super().__init__()
-        self.proj = _conv_bn_relu(dino_dim, channels, kernel=3, stride=2)
+        self.proj = conv_bn_relu(dino_dim, channels, kernel=3, stride=2)
 
     def forward(self, dino_patch: torch.Tensor) -> torch.Tensor:
         return self.proj(dino_patch)
@@ -275,10 +267,10 @@ class FusionBlock(nn.Module):
             self.H = nn.Sequential(
                 nn.Conv2d(channels, channels, 3, padding=1, groups=channels, bias=False),
                 nn.BatchNorm2d(channels),
-                _conv_bn_relu(channels, channels, kernel=1),
+                conv_bn_relu(channels, channels, kernel=1),
             )
         else:
-            self.H = _conv_bn_relu(channels, channels, kernel=3)
+            self.H = conv_bn_relu(channels, channels, kernel=3)
         self.channel_attn = ChannelAttention(channels, reduction)
         self.scale = nn.Parameter(torch.zeros(()))  # lambda
 
@@ -293,8 +285,8 @@ class DecoderBlock(nn.Module):
     def __init__(self, c_in: int, c_skip: int, c_out: int, *, upsample: bool, convs: int) -> None:
         super().__init__()
         self.upsample = upsample
-        layers = [_conv_bn_relu(c_in + c_skip, c_out)]
-        layers += [_conv_bn_relu(c_out, c_out) for _ in range(convs - 1)]
+        layers = [conv_bn_relu(c_in + c_skip, c_out)]
+        layers += [conv_bn_relu(c_out, c_out) for _ in range(convs - 1)]
         self.convs = nn.Sequential(*layers)
 
     def forward(self, x: torch.Tensor, skip: torch.Tensor | None = None) -> torch.Tensor:
@@ -346,12 +338,12 @@ class ImageGuidedRefinement(nn.Module):
     def __init__(self, channels: int, image_channels: int) -> None:
         super().__init__()
         self.image_encoder = nn.Sequential(
-            _conv_bn_relu(3, image_channels), _conv_bn_relu(image_channels, image_channels)
+            conv_bn_relu(3, image_channels), conv_bn_relu(image_channels, image_channels)
         )
         last_norm = nn.BatchNorm2d(channels)
         nn.init.zeros_(last_norm.weight)
         self.residual = nn.Sequential(
-            _conv_bn_relu(channels + image_channels, channels),
+            conv_bn_relu(channels + image_channels, channels),
             nn.Conv2d(channels, channels, 3, padding=1, bias=False),
             last_norm,
         )

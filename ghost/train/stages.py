@@ -592,7 +592,7 @@ def assemble(
     ``model_size`` defaults to the TransDecomp run's resolution and ``mask_size`` to the TransDINO
     run's; the manifest records ``mask_size`` only where the two differ.
     """
-    backbone, binfo = load_run_stage(runs["transdino"], "backbone")
+    backbone, _ = load_run_stage(runs["transdino"], "backbone")
     networks, provenance = {}, {"trained": True, "stages": {}}
     for name in NETWORKS:
         networks[name], info = load_run_stage(runs[name], name)
