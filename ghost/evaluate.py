@@ -124,6 +124,16 @@ def evaluate(
     return summary
 
 
+@dataclass(frozen=True)
+class RowScore:
+    """One image's depth scored against a frame's ground truth: the metrics, after the fit of a
+    relative prediction (``depth = scale * prediction + shift``; 1 and 0 for a metric one)."""
+
+    metrics: dict[str, float]
+    scale: float = 1.0
+    shift: float = 0.0
+
+
 @dataclass
 class FrameScores:
     """What ``score_frames`` gathers: per-row and per-stage metrics, and the lines of the CSV files."""
@@ -154,9 +164,10 @@ def score_frames(
             bar.write(f"ghost eval: skipped frame {name}: {scores.failures[-1][1]}", file=sys.stderr)
             scores.lines.append({"frame": name, "row": "", "error": scores.failures[-1][1]})
             continue
-        for row, (values, scale, shift) in scored.items():
-            scores.rows.setdefault(row, []).append(values)
-            scores.lines.append({"frame": name, "row": row, "scale": scale, "shift": shift, **values, "error": ""})
+        for row, score in scored.items():
+            scores.rows.setdefault(row, []).append(score.metrics)
+            line = {"frame": name, "row": row, "scale": score.scale, "shift": score.shift, **score.metrics, "error": ""}
+            scores.lines.append(line)
         for stage, values in stage_scores.items():
             scores.stages.setdefault(stage, []).append(values)
         if stage_scores:
@@ -200,8 +211,8 @@ def evaluate_frame(
     gt_normals: str = "stored",
     gt_mask: bool = False,
     input_blur: float = 0.0,
-) -> tuple[dict[str, tuple[dict[str, float], float, float]], dict[str, dict[str, float]]]:
-    """One frame: {row: (metrics, scale, shift)} and {stage: metrics} (see ``evaluate``)."""
+) -> tuple[dict[str, RowScore], dict[str, dict[str, float]]]:
+    """One frame: {row: its RowScore} and {stage: metrics} (see ``evaluate``)."""
     missing = [f for f in ("rgb", "depth", "mask", "K") if getattr(sample, f) is None]
     if missing:
         raise ValueError(f"frame {sample.name!r} has no {', '.join(missing)}: ghost eval needs ground truth")
@@ -235,8 +246,8 @@ def evaluate_frame(
 
 def score_prediction(
     prediction: DepthPrediction, sample: Sample, *, align: str = "scale_shift", normal_baseline: int = 1
-) -> tuple[dict[str, float], float, float]:
-    """(metrics, scale, shift) of one prediction against the sample's ground truth inside its mask."""
+) -> RowScore:
+    """One prediction against the sample's ground truth inside its mask."""
     depth = prediction.depth
     if depth.shape != sample.depth.shape:
         raise ValueError(f"depth model returned {depth.shape} for a {sample.depth.shape} image")
@@ -253,7 +264,7 @@ def score_prediction(
     else:
         normals = dict.fromkeys(metrics.NORMAL_KEYS, float("nan"))
     values.update({f"normal_{k}": v for k, v in normals.items()})
-    return values, scale, shift
+    return RowScore(values, scale, shift)
 
 
 def stage_metrics(layers: Any, sample: Sample) -> dict[str, dict[str, float]]:

@@ -17,6 +17,7 @@ import logging
 import os
 import sys
 import threading
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -40,7 +41,17 @@ log = logging.getLogger("ghost_viz")
 LOOPBACK = {"127.0.0.1", "localhost", "::1"}
 DEFAULT_DEPTH = "mono-lite"
 SAMPLES_DIR = Path(__file__).resolve().parent.parent / "assets" / "samples"
-Initial = tuple[Sample, RunResult, dict, dict[str, Cloud], list[str]]
+
+
+@dataclass(frozen=True)
+class InitialView:
+    """The start-up sample, run once by the server, that every new tab opens on."""
+
+    sample: Sample
+    result: RunResult
+    cache: dict  # the run's stage cache, shared by the tabs (its entries are never changed)
+    clouds: dict[str, Cloud]
+    notes: list[str]
 
 
 def demo_sample(height: int = 480, width: int = 640) -> Sample:
@@ -103,7 +114,7 @@ class GhostVizApp:
         # so that the tab is closed as soon as it exists, instead of living on with nobody to see it.
         self._connecting: set[int] = set()
         self._gone_while_connecting: set[int] = set()
-        self.initial: Initial | None = self._preload() if preload else None
+        self.initial: InitialView | None = self._preload() if preload else None
         self.origin_policy = OriginPolicy.with_extra(host, allow_origins)
         with guard_handshakes(self.origin_policy):
             self.server = viser.ViserServer(host=host, port=port, verbose=False)
@@ -135,7 +146,7 @@ class GhostVizApp:
                 log.exception("cannot read the first frame of %s", self.dataset.root)
         return demo_sample(), "a drawn demo frame"
 
-    def _preload(self) -> Initial | None:
+    def _preload(self) -> InitialView | None:
         sample, where = self._preload_sample()
         sample, notes = fit_for_models(sample)
         log.info("processing the start-up sample %s from %s", sample.name, where)
@@ -146,7 +157,7 @@ class GhostVizApp:
             log.exception("the start-up sample failed; tabs start empty")
             return None
         clouds, cloud_notes = build_clouds(result, max_points=self.max_points)
-        return sample, result, cache, clouds, notes + cloud_notes
+        return InitialView(sample, result, cache, clouds, notes + cloud_notes)
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
         with self._tabs_lock:

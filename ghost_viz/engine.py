@@ -269,7 +269,7 @@ class Engine:
         metrics = {}
         for row, shown in depths.items():
             prediction = DepthPrediction(depth=shown.depth, metric=True)
-            metrics[row], _, _ = score_prediction(prediction, truth, align="none", normal_baseline=baseline)
+            metrics[row] = score_prediction(prediction, truth, align="none", normal_baseline=baseline).metrics
         if sample.mask is None:
             run.notes.append("no ground-truth mask: metrics inside GHOST's mask")
         run.timings["metrics"] = time.perf_counter() - start

@@ -46,7 +46,7 @@ from ghost_viz.uploads import UploadLimits
 from ghost_viz.worker import QueueFull
 
 if TYPE_CHECKING:
-    from ghost_viz.app import GhostVizApp
+    from ghost_viz.app import GhostVizApp, InitialView
 
 log = logging.getLogger(__name__)
 
@@ -573,17 +573,16 @@ class Tab:
 
     # --- lifecycle -----------------------------------------------------------------------------
 
-    def start(self, initial: tuple[Sample, RunResult, dict, dict[str, Cloud], list[str]] | None) -> None:
+    def start(self, initial: InitialView | None) -> None:
         """Show the server's preprocessed sample at once, so the first view is not empty."""
         if initial is None:
             self.panels.input.status.content = "Upload a photo to start."
             return
-        sample, result, cache, clouds, notes = initial
-        self.state.set_input(sample, source="sample", notes=notes, original_size=sample.size)
+        self.state.set_input(initial.sample, source="sample", notes=initial.notes, original_size=initial.sample.size)
         with self.state.lock:
-            self.state.cache = dict(cache)  # immutable entries: sharing them costs no memory
-            self.state.runs = result.index
-        self.show(result, clouds=clouds)
+            self.state.cache = dict(initial.cache)  # immutable entries: sharing them costs no memory
+            self.state.runs = initial.result.index
+        self.show(initial.result, clouds=initial.clouds)
 
     def close(self) -> None:
         """The tab closed: cancel its waiting run, close its recording, drop its arrays."""

@@ -269,8 +269,8 @@ def test_the_app_and_ghost_eval_score_a_frame_alike():
     app = Engine(StubPipeline(), CountingDepth()).compute(sample, RunOptions(), {}, index=1).metrics
     table, _ = evaluate_frame(sample, CountingDepth(), StubPipeline(), align="none")
     for row in ("raw", "ghost"):
-        assert app[row]["normal_mean"] == pytest.approx(table[row][0]["normal_mean"], abs=1e-6), row
-        assert app[row]["rmse"] == pytest.approx(table[row][0]["rmse"], abs=1e-6), row
+        assert app[row]["normal_mean"] == pytest.approx(table[row].metrics["normal_mean"], abs=1e-6), row
+        assert app[row]["rmse"] == pytest.approx(table[row].metrics["rmse"], abs=1e-6), row
 
 
 def test_align_depth_fits_both_to_the_ground_truth_outside_the_mask_or_ghost_to_raw(pipeline):

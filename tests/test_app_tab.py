@@ -172,12 +172,14 @@ def test_tabs_keep_their_own_results_and_closing_frees_them(app):
 
 def test_start_shows_the_preloaded_sample(app, tmp_path):
     sample = demo_sample(48, 64)
-    result = app.engine.compute(sample, __import__("ghost_viz.state").state.RunOptions(), {}, index=1)
+    from ghost_viz.app import InitialView
     from ghost_viz.scene import build_clouds
+    from ghost_viz.state import RunOptions
 
+    result = app.engine.compute(sample, RunOptions(), {}, index=1)
     clouds, notes = build_clouds(result)
     tab = Tab(app, FakeClient(app.server, client_id=900))
-    tab.start((sample, result, {}, clouds, notes))
+    tab.start(InitialView(sample, result, {}, clouds, notes))
     assert tab.state.result is result and tab.clouds is clouds and tab.state.source == "sample"
     tab.close()
 
