@@ -207,6 +207,9 @@ def test_moge2_against_stand_in(tmp_path, monkeypatch) -> None:
     np.testing.assert_allclose(p.K, geometry.intrinsics_matrix(0.6 * W, 0.6 * W, (W - 1) / 2, (H - 1) / 2))
     np.testing.assert_allclose(model.predict(_rgb(), K=K_INPUT).K, K_INPUT, atol=1e-6)  # the known focal is kept
 
+    with pytest.raises(ValueError, match="moge2 takes no variant"):  # the checkpoint says which one it is
+        get_depth_model("moge2", weights=tmp_path, device="cpu", variant="vitl")
+
     torch.save({"model_config": {}, "model": {}}, tmp_path / "model.pt")
     with pytest.raises(ValueError, match="missing keys"):
         get_depth_model("moge2", weights=tmp_path, device="cpu")

@@ -99,6 +99,8 @@ class MoGe2Depth:
         num_tokens: an explicit token count, overriding ``resolution_level``.
         use_K: pass the known focal length (as ``fov_x``) when ``predict`` gets a K.
         fp16: half precision on CUDA (MoGe's default there); ignored on the CPU.
+        variant: refused: a MoGe-2 checkpoint carries its own architecture (ViT-S/B/L), so the
+            variant is the weights file's (``--depth-variant`` is for models whose files do not say).
     """
 
     name = "moge2"
@@ -114,6 +116,11 @@ class MoGe2Depth:
         fp16: bool = True,
         variant: str | None = None,
     ) -> None:
+        if variant is not None:
+            raise ValueError(
+                f"moge2 takes no variant (got {variant!r}): the checkpoint says which MoGe-2 it is; "
+                "pass its model.pt with --depth-weights"
+            )
         self.path = find_weights(weights, model="MoGe-2", names=("model.pt",), get=WEIGHTS_SOURCE)
         self.device = select_device(device)
         self.model = load_model(self.path, self.device)
@@ -122,7 +129,6 @@ class MoGe2Depth:
         self.num_tokens = None if num_tokens is None else int(num_tokens)
         self.use_K = bool(use_K)
         self.fp16 = bool(fp16) and self.device.type == "cuda"
-        self.variant = variant
 
     def run(self, inputs: dict[str, Any]) -> dict[str, np.ndarray]:
         """The model call: preprocess()'s arrays in, infer()'s outputs as NumPy out."""
