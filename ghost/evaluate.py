@@ -23,7 +23,6 @@ the ground truth: TransDINO mIoU, DAF-Net normals, TransDecomp reconstruction L1
 from __future__ import annotations
 
 import csv
-import json
 import math
 import sys
 from collections.abc import Callable, Sequence
@@ -35,6 +34,7 @@ import numpy as np
 
 from ghost import geometry, metrics
 from ghost.data import Sample, open_dataset
+from ghost.data.io import strict_json
 from ghost.downstream.base import DepthModel, DepthPrediction
 
 # Table 5: which stages each ablation row leaves out.
@@ -314,16 +314,8 @@ def mean_metrics(values: list[dict[str, float]]) -> dict[str, float]:
 # --- writing ----------------------------------------------------------------------------------
 
 
-def _clean(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: _clean(v) for k, v in value.items()}
-    if isinstance(value, float) and not math.isfinite(value):
-        return None  # JSON has no NaN
-    return value
-
-
 def write_json(path: Path, value: Any) -> None:
-    path.write_text(json.dumps(_clean(value), indent=2) + "\n")
+    path.write_text(strict_json(value, indent=2) + "\n")
 
 
 def write_csv(path: Path, lines: list[dict[str, Any]], columns: Sequence[str]) -> None:

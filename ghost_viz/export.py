@@ -7,7 +7,6 @@ temporary folder (open3d and trimesh write to paths) and the browser gets a fixe
 from __future__ import annotations
 
 import io
-import json
 import re
 import tempfile
 from pathlib import Path
@@ -16,6 +15,7 @@ import cv2
 import numpy as np
 
 from ghost import geometry
+from ghost.data.io import strict_json
 from ghost.visualize import caption, figure_strip, strip
 from ghost_viz.panels import depth_pictures
 from ghost_viz.state import CLOUD_TITLES, RunResult
@@ -99,9 +99,9 @@ def layers_npz(result: RunResult) -> bytes:
     info = {
         "frame": result.sample.name, "K_source": result.K_source, "timings": result.timings,
         "overrides": result.layers.overrides, "metrics": result.metrics, "notes": list(result.notes),
-        "trained": result.layers.trained,
+        "trained": result.layers.trained, "alignment": result.alignment,
     }  # fmt: skip
-    arrays["info_json"] = np.array(json.dumps(info, default=float))
+    arrays["info_json"] = np.array(strict_json(info))
     buffer = io.BytesIO()
     np.savez_compressed(buffer, **arrays)
     return buffer.getvalue()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import json
 import math
 import subprocess
 import sys
@@ -214,6 +215,15 @@ def test_exports(truth_result):
     assert export.cloud_bytes(result, "gt", "glb")[:4] == b"glTF"
     with np.load(io.BytesIO(export.layers_npz(result)), allow_pickle=False) as npz:
         assert {"rgb", "alpha", "normal", "composite", "depth_raw", "depth_ghost", "depth_gt", "K"} <= set(npz.files)
+        info_text = str(npz["info_json"])
+
+    def refuse(constant):
+        raise ValueError(f"non-standard JSON constant {constant}")
+
+    info = json.loads(info_text, parse_constant=refuse)  # strict JSON: null, never NaN
+    assert info["frame"] == "truth" and info["alignment"] == "none"
+    nan_metrics = [k for k, v in result.metrics["raw"].items() if not np.isfinite(v)]
+    assert all(info["metrics"]["raw"][k] is None for k in nan_metrics)
     assert export.safe_stem("../../etc/passwd") == "passwd"
     assert export.safe_stem("!!!") == "frame" and len(export.safe_stem("a" * 9000 + ".png")) <= 64
 

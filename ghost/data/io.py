@@ -15,7 +15,10 @@ A missing file raises ``FileNotFoundError`` and an unreadable one ``ValueError``
 
 from __future__ import annotations
 
+import json
+import math
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -196,3 +199,23 @@ def write_depth(path: str | Path, depth: np.ndarray) -> Path:
     else:
         raise ValueError(f"unknown depth format {suffix!r} for {path}; expected one of {DEPTH_SUFFIXES}")
     return path
+
+
+def strict_json(value: Any, **dumps_options: Any) -> str:
+    """``value`` as standard JSON: NaN and infinities become null (JSON has neither), NumPy scalars
+    and arrays plain numbers and lists, tuples lists."""
+
+    def clean(item: Any) -> Any:
+        if isinstance(item, dict):
+            return {str(k): clean(v) for k, v in item.items()}
+        if isinstance(item, (list, tuple)):
+            return [clean(v) for v in item]
+        if isinstance(item, np.ndarray):
+            return clean(item.tolist())
+        if isinstance(item, np.generic):
+            item = item.item()
+        if isinstance(item, float) and not math.isfinite(item):
+            return None
+        return item
+
+    return json.dumps(clean(value), allow_nan=False, **dumps_options)
