@@ -96,6 +96,15 @@ def _check_weights(obj: object) -> None:
 # TransDINO (Sec. 3.2)
 
 
+def _soft_overlap(logits: torch.Tensor, target: torch.Tensor, from_logits: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per image: (sum(p t), sum p + sum t) over (C, H, W), p the soft prediction."""
+    prob = _check(logits, "logits")
+    prob = torch.sigmoid(prob) if from_logits else prob
+    target = _check(target, "target", prob.shape[1])
+    inter = (prob * target).flatten(1).sum(1)
+    return inter, prob.flatten(1).sum(1) + target.flatten(1).sum(1)
+
+
 def dice_loss(
     logits: torch.Tensor, target: torch.Tensor, *, eps: float = 1.0, from_logits: bool = True
 ) -> torch.Tensor:
@@ -115,11 +124,7 @@ def dice_loss(
         logits: (B, 1, H, W) logits (or probabilities with ``from_logits=False``).
         target: (B, 1, H, W) binary mask (bool or float).
     """
-    prob = _check(logits, "logits")
-    prob = torch.sigmoid(prob) if from_logits else prob
-    target = _check(target, "target", prob.shape[1])
-    inter = (prob * target).flatten(1).sum(1)
-    total = prob.flatten(1).sum(1) + target.flatten(1).sum(1)
+    inter, total = _soft_overlap(logits, target, from_logits)
     return (1.0 - (2.0 * inter + eps) / (total + eps)).mean()
 
 
@@ -133,11 +138,8 @@ def iou_loss(logits: torch.Tensor, target: torch.Tensor, *, eps: float = 1.0, fr
         logits: (B, 1, H, W) logits (or probabilities with ``from_logits=False``).
         target: (B, 1, H, W) binary mask (bool or float).
     """
-    prob = _check(logits, "logits")
-    prob = torch.sigmoid(prob) if from_logits else prob
-    target = _check(target, "target", prob.shape[1])
-    inter = (prob * target).flatten(1).sum(1)
-    union = prob.flatten(1).sum(1) + target.flatten(1).sum(1) - inter
+    inter, total = _soft_overlap(logits, target, from_logits)
+    union = total - inter
     return (1.0 - (inter + eps) / (union + eps)).mean()
 
 

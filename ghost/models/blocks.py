@@ -69,3 +69,12 @@ def unit_vectors(raw: torch.Tensor, *, eps: float, fallback: tuple[float, float,
     if fallback is None:
         return unit
     return torch.where(norm > eps, unit, raw.new_tensor(fallback).view(1, 3, 1, 1).expand_as(raw))
+
+
+def stage_outputs(stages: nn.ModuleList, x: torch.Tensor) -> list[torch.Tensor]:
+    """Run an encoder's stages in turn and keep each one's output (its skip features), finest first."""
+    features = []
+    for stage in stages:
+        x = stage(x)
+        features.append(x)
+    return features

@@ -46,7 +46,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ghost.backbones import PATCH_SIZE, DinoFeatures
-from ghost.models.blocks import conv_bn_relu, unit_vectors
+from ghost.models.blocks import conv_bn_relu, stage_outputs, unit_vectors
 
 # A surface facing the camera in the OpenCV frame; also the answer where the raw normal vanishes.
 FACING_CAMERA = (0.0, 0.0, -1.0)
@@ -190,11 +190,7 @@ class MMSA(nn.Module):
         self.stages = nn.ModuleList(stages)
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
-        features = []
-        for stage in self.stages:
-            x = stage(x)
-            features.append(x)
-        return features
+        return stage_outputs(self.stages, x)
 
 
 class _DinoProjection(nn.Module):

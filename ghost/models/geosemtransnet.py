@@ -49,6 +49,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ghost.backbones import PATCH_SIZE, DinoFeatures
+from ghost.models.blocks import stage_outputs
 
 SRC_CHANNELS = 5  # I_src = RGB, F, alpha
 COND_CHANNELS = 5  # P = N (3), M, I_fg
@@ -132,11 +133,7 @@ class TextureEncoder(nn.Module):
         )
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
-        features = []
-        for stage in self.stages:
-            x = stage(x)
-            features.append(x)
-        return features
+        return stage_outputs(self.stages, x)
 
 
 class SemanticAdapter(nn.Module):
