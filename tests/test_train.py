@@ -269,15 +269,13 @@ def test_background_negatives_show_some_frames_as_their_empty_background(frames)
     plain = without.batch(indices, torch.Generator().manual_seed(3))  # the same crops and colours
     shown = task.batch(indices, torch.Generator().manual_seed(3))
 
-    empty = shown["mask"].flatten(1).amax(1) == 0
-    assert plain["mask"].flatten(1).amax(1).min() > 0  # every frame of the four has glass
+    empty = shown.mask.flatten(1).amax(1) == 0
+    assert plain.mask.flatten(1).amax(1).min() > 0  # every frame of the four has glass
     assert 0 < int(empty.sum()) < len(indices)
-    torch.testing.assert_close(shown["rgb"][empty], plain["background"][empty], rtol=0, atol=0)
-    torch.testing.assert_close(shown["rgb"][~empty], plain["rgb"][~empty], rtol=0, atol=0)
-    torch.testing.assert_close(shown["mask"][~empty], plain["mask"][~empty], rtol=0, atol=0)
-    assert not torch.equal(
-        plain["background"][empty], plain["rgb"][empty]
-    )  # the glass is gone, not the frame shown twice
+    torch.testing.assert_close(shown.rgb[empty], plain.background[empty], rtol=0, atol=0)
+    torch.testing.assert_close(shown.rgb[~empty], plain.rgb[~empty], rtol=0, atol=0)
+    torch.testing.assert_close(shown.mask[~empty], plain.mask[~empty], rtol=0, atol=0)
+    assert not torch.equal(plain.background[empty], plain.rgb[empty])  # the glass is gone, not the frame shown twice
 
 
 def test_blur_sigma_blurs_the_image_and_not_the_mask(frames):
@@ -290,13 +288,13 @@ def test_blur_sigma_blurs_the_image_and_not_the_mask(frames):
     blurred = TransDINOTask(frames, frames, SIZE, upstream={}, min_crop=0.8, blur_sigma=2.0).batch(
         torch.arange(4), torch.Generator().manual_seed(5)
     )
-    assert torch.equal(blurred["mask"], plain["mask"])
-    assert not torch.equal(blurred["rgb"], plain["rgb"])
+    assert torch.equal(blurred.mask, plain.mask)
+    assert not torch.equal(blurred.rgb, plain.rgb)
 
     def edges(rgb):
         return (rgb[..., 1:] - rgb[..., :-1]).abs().mean()
 
-    assert edges(blurred["rgb"]) < edges(plain["rgb"])
+    assert edges(blurred.rgb) < edges(plain.rgb)
 
 
 def test_background_negatives_need_backgrounds(frames):

@@ -8,6 +8,7 @@ pixels: a crop moves (cx, cy), the resize scales the focal lengths, a flip negat
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,6 +36,30 @@ def resize_batch(batch: dict[str, torch.Tensor], size: tuple[int, int]) -> dict[
         else:
             out[key] = F.interpolate(value, size=size, mode="nearest")
     return out
+
+
+@dataclass
+class TrainBatch:
+    """A batch of training frames as (B, C, h, w) tensors at the training size (``K`` (B, 3, 3)), the
+    record every task's loss and validation read; a field the data does not have is None."""
+
+    rgb: torch.Tensor | None = None
+    mask: torch.Tensor | None = None
+    normals: torch.Tensor | None = None
+    background: torch.Tensor | None = None
+    opaque_rgb: torch.Tensor | None = None
+    depth: torch.Tensor | None = None
+    K: torch.Tensor | None = None
+
+    @classmethod
+    def of(cls, fields: dict[str, torch.Tensor]) -> TrainBatch:
+        """The record of :func:`augment_batch`'s (or :func:`resize_batch`'s) fields."""
+        return cls(**{f.name: fields[f.name] for f in dataclasses.fields(cls) if f.name in fields})
+
+    def __getitem__(self, items: slice) -> TrainBatch:
+        """The frames ``items`` of every field (a batch of validation frames)."""
+        return TrainBatch(**{f.name: None if v is None else v[items] for f in dataclasses.fields(self)
+                             for v in [getattr(self, f.name)]})  # fmt: skip
 
 
 def augment_batch(

@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 
 from ghost.downstream.mono import MonoLite, MonoLiteConfig, focal_scale
-from ghost.train.augment import CameraModel, augment_batch, resize_batch, simulate_camera
+from ghost.train.augment import CameraModel, TrainBatch, augment_batch, resize_batch, simulate_camera
 from ghost.train.cache import decode
 
 
@@ -87,12 +87,14 @@ class MonoTask:
             "mask": decode("mask", self.masks[indices]),
             "K": self.K[indices],
         }
-        batch = augment_batch(batch, self.size, generator, min_crop=self.min_crop, max_aspect=self.max_aspect)
+        b = TrainBatch.of(
+            augment_batch(batch, self.size, generator, min_crop=self.min_crop, max_aspect=self.max_aspect)
+        )
         if self.camera is not None:
-            batch["opaque_rgb"] = simulate_camera(batch["opaque_rgb"], generator, self.camera)
-        scale = focal_scale(batch["K"], self.size[1], self.config.canonical_fx)
-        weight = 1 + (self.object_weight - 1) * batch["mask"] if self.object_weight != 1 else None
-        return mono_loss(self.model(batch["opaque_rgb"]), batch["depth"], scale, weight)
+            b.opaque_rgb = simulate_camera(b.opaque_rgb, generator, self.camera)
+        scale = focal_scale(b.K, self.size[1], self.config.canonical_fx)
+        weight = 1 + (self.object_weight - 1) * b.mask if self.object_weight != 1 else None
+        return mono_loss(self.model(b.opaque_rgb), b.depth, scale, weight)
 
     def predict(self, rgb: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
         scale = focal_scale(K, rgb.shape[-1], self.config.canonical_fx)

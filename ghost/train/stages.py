@@ -42,7 +42,15 @@ from ghost.checkpoint import (
 from ghost.models.registry import DINO_READERS, NETWORKS, backbone_fields, build_network, preset_config
 from ghost.models.transdecomp import reconstruct
 from ghost.pipeline import MASK_THRESHOLD  # validation cuts at the pipeline's default, whatever a manifest ships
-from ghost.train.augment import CameraModel, augment_batch, denoise_renders, random_blur, resize_batch, simulate_camera
+from ghost.train.augment import (
+    CameraModel,
+    TrainBatch,
+    augment_batch,
+    denoise_renders,
+    random_blur,
+    resize_batch,
+    simulate_camera,
+)
 from ghost.train.cache import decode
 
 FIELDS = ("rgb", "mask", "normals", "background", "opaque_rgb", "K")
@@ -156,24 +164,23 @@ class StageTask:
         values = {k: tuple(v) if isinstance(v, list) else v for k, v in self.config_overrides.items()}
         return dataclasses.replace(preset, **values)
 
-    def batch(self, indices: torch.Tensor, generator: torch.Generator) -> dict[str, torch.Tensor]:
+    def batch(self, indices: torch.Tensor, generator: torch.Generator) -> TrainBatch:
         """Augmented frames; the camera model, when on, sees the image last, as a camera would."""
         raw = {k: decode(k, v[indices]) for k, v in self.train_data.items()}
-        b = self.stage_batch(
-            augment_batch(raw, self.size, generator, min_crop=self.min_crop, max_aspect=self.max_aspect), generator
-        )
+        augmented = augment_batch(raw, self.size, generator, min_crop=self.min_crop, max_aspect=self.max_aspect)
+        b = self.stage_batch(TrainBatch.of(augmented), generator)
         if self.camera is not None:
-            b["rgb"] = simulate_camera(b["rgb"], generator, self.camera)
+            b.rgb = simulate_camera(b.rgb, generator, self.camera)
         return b
 
-    def stage_batch(self, b: dict[str, torch.Tensor], generator: torch.Generator) -> dict[str, torch.Tensor]:
+    def stage_batch(self, b: TrainBatch, generator: torch.Generator) -> TrainBatch:
         """What a stage changes in a batch before the camera model (none by default)."""
         return b
 
     def val_batches(self, batch_size: int = 16):
-        n = self.val["rgb"].shape[0]
-        for i in range(0, n, batch_size):
-            yield {k: v[i : i + batch_size] for k, v in self.val.items()}
+        val = TrainBatch.of(self.val)
+        for i in range(0, val.rgb.shape[0], batch_size):
+            yield val[i : i + batch_size]
 
     # Upstream inputs, computed without gradients by frozen modules.
     @torch.no_grad()
@@ -181,15 +188,15 @@ class StageTask:
         return self.upstream["backbone"](rgb)
 
     @torch.no_grad()
-    def mask_input(self, b: dict[str, torch.Tensor], feats) -> torch.Tensor:
+    def mask_input(self, b: TrainBatch, feats) -> torch.Tensor:
         if self.inputs == "predicted":
-            logits = self.upstream["transdino"](b["rgb"], feats)
+            logits = self.upstream["transdino"](b.rgb, feats)
             return (torch.sigmoid(logits.float()) > MASK_THRESHOLD).float()
-        return b["mask"]
+        return b.mask
 
     @torch.no_grad()
-    def decomposition(self, b: dict[str, torch.Tensor], mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        alpha, fg = self.upstream["transdecomp"](b["rgb"], mask)
+    def decomposition(self, b: TrainBatch, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        alpha, fg = self.upstream["transdecomp"](b.rgb, mask)
         return alpha.float(), fg.float()
 
     def export(self, out: Path, provenance: dict) -> None:
@@ -255,22 +262,20 @@ class TransDINOTask(StageTask):
                 return self.backbone(rgb)
         return self.backbone(rgb)
 
-    def stage_batch(self, b: dict[str, torch.Tensor], generator: torch.Generator) -> dict[str, torch.Tensor]:
+    def stage_batch(self, b: TrainBatch, generator: torch.Generator) -> TrainBatch:
         if self.background_negatives > 0:
-            shown_empty = (torch.rand(len(b["rgb"]), generator=generator) < self.background_negatives)[
-                :, None, None, None
-            ]
-            b["rgb"] = torch.where(shown_empty, b["background"], b["rgb"])
-            b["mask"] = b["mask"] * ~shown_empty
-        b["rgb"] = random_blur(b["rgb"], generator, self.blur_sigma)
+            shown_empty = (torch.rand(len(b.rgb), generator=generator) < self.background_negatives)[:, None, None, None]
+            b.rgb = torch.where(shown_empty, b.background, b.rgb)
+            b.mask = b.mask * ~shown_empty
+        b.rgb = random_blur(b.rgb, generator, self.blur_sigma)
         return b
 
     def loss(self, indices, generator):
         b = self.batch(indices, generator)
-        logits = self.net(b["rgb"], self._features(b["rgb"]))
-        total, terms = losses.transdino_loss(logits, b["mask"])
+        logits = self.net(b.rgb, self._features(b.rgb))
+        total, terms = losses.transdino_loss(logits, b.mask)
         if self.bce_weight > 0:
-            terms["bce"] = F.binary_cross_entropy_with_logits(logits.float(), b["mask"])
+            terms["bce"] = F.binary_cross_entropy_with_logits(logits.float(), b.mask)
             total = total + self.bce_weight * terms["bce"]
         return total, {k: float(v.detach()) for k, v in terms.items()}
 
@@ -289,8 +294,8 @@ class TransDINOTask(StageTask):
         glass class's IoU (frames without glass left out of the latter)."""
         ious, fg = [], []
         for b in self.val_batches():
-            pred = torch.sigmoid(self.net(b["rgb"], self.backbone(b["rgb"])).float()) > MASK_THRESHOLD
-            for p, g in zip(pred[:, 0].numpy(), (b["mask"][:, 0] > 0.5).numpy()):
+            pred = torch.sigmoid(self.net(b.rgb, self.backbone(b.rgb)).float()) > MASK_THRESHOLD
+            for p, g in zip(pred[:, 0].numpy(), (b.mask[:, 0] > 0.5).numpy()):
                 ious.append(metrics.miou(p, g))
                 fg.append(metrics.mask_iou(p, g))
         return {"val_miou": float(np.mean(ious)), "val_iou_object": float(np.nanmean(fg))}
@@ -308,20 +313,19 @@ class TransDecompTask(StageTask):
 
     def loss(self, indices, generator):
         b = self.batch(indices, generator)
-        mask = self.mask_input(b, self.features(b["rgb"])) if self.inputs == "predicted" else b["mask"]
-        alpha, fg = self.net(b["rgb"], mask)
-        total, terms = losses.transdecomp_loss(alpha, fg, b["background"], b["rgb"], mask)
+        mask = self.mask_input(b, self.features(b.rgb)) if self.inputs == "predicted" else b.mask
+        alpha, fg = self.net(b.rgb, mask)
+        total, terms = losses.transdecomp_loss(alpha, fg, b.background, b.rgb, mask)
         return total, {k: float(v.detach()) for k, v in terms.items()}
 
     def validate(self) -> dict[str, float]:
         rec, alpha_mean = [], []
         for b in self.val_batches():
-            alpha, fg = self.net(b["rgb"], b["mask"])
+            alpha, fg = self.net(b.rgb, b.mask)
             rec.append(
-                losses.masked_l1_reconstruction(reconstruct(alpha, fg, b["background"]), b["rgb"], b["mask"])
-                * len(alpha)
+                losses.masked_l1_reconstruction(reconstruct(alpha, fg, b.background), b.rgb, b.mask) * len(alpha)
             )
-            alpha_mean.append(((alpha * b["mask"]).flatten(1).sum(1) / b["mask"].flatten(1).sum(1).clamp(min=1)).sum())
+            alpha_mean.append(((alpha * b.mask).flatten(1).sum(1) / b.mask.flatten(1).sum(1).clamp(min=1)).sum())
         n = self.val["rgb"].shape[0]
         return {"val_rec_l1": float(sum(rec) / n), "val_alpha_mean": float(sum(alpha_mean) / n)}
 
@@ -346,17 +350,17 @@ class DAFNetTask(StageTask):
         self.trainable = {"dafnet": self.net}
 
     def _forward(self, b):
-        feats = self.features(b["rgb"])
+        feats = self.features(b.rgb)
         mask = self.mask_input(b, feats)
         alpha, fg = self.decomposition(b, mask)
-        normal, kappa = self.net(b["rgb"], mask, alpha, fg, feats)
+        normal, kappa = self.net(b.rgb, mask, alpha, fg, feats)
         return normal, kappa, alpha, mask
 
     def loss(self, indices, generator):
         b = self.batch(indices, generator)
         normal, kappa, alpha, mask = self._forward(b)
-        supervised = b["mask"] * (b["normals"].norm(dim=1, keepdim=True) > 0.5).float()
-        total, terms = losses.dafnet_loss(normal, kappa, b["normals"], alpha, supervised)
+        supervised = b.mask * (b.normals.norm(dim=1, keepdim=True) > 0.5).float()
+        total, terms = losses.dafnet_loss(normal, kappa, b.normals, alpha, supervised)
         return total, {k: float(v.detach()) for k, v in terms.items()}
 
     def validate(self) -> dict[str, float]:
@@ -365,13 +369,13 @@ class DAFNetTask(StageTask):
             if self.inputs == "predicted":
                 normal, _, _, _ = self._forward(b)
             else:
-                feats = self.features(b["rgb"])
-                alpha, fg = self.decomposition(b, b["mask"])
-                normal, _ = self.net(b["rgb"], b["mask"], alpha, fg, feats)
-            oriented, unoriented = angular_error_deg(normal, b["normals"], b["mask"])
+                feats = self.features(b.rgb)
+                alpha, fg = self.decomposition(b, b.mask)
+                normal, _ = self.net(b.rgb, b.mask, alpha, fg, feats)
+            oriented, unoriented = angular_error_deg(normal, b.normals, b.mask)
             errs.append(oriented)
             errs_u.append(unoriented)
-            weights.append(float((b["mask"] > 0.5).sum()))
+            weights.append(float((b.mask > 0.5).sum()))
         total = sum(weights)
         return {
             "val_angle_deg": sum(e * w for e, w in zip(errs, weights)) / total,
@@ -394,28 +398,28 @@ class GeoSemTransNetTask(StageTask):
     @torch.no_grad()
     def _normals(self, b, mask, alpha, fg, feats) -> torch.Tensor:
         if self.inputs == "predicted":
-            normal, _ = self.upstream["dafnet"](b["rgb"], mask, alpha, fg, feats)
+            normal, _ = self.upstream["dafnet"](b.rgb, mask, alpha, fg, feats)
             return normal.float() * mask
-        return b["normals"] * mask
+        return b.normals * mask
 
     def _forward(self, b):
-        feats = self.features(b["rgb"])
+        feats = self.features(b.rgb)
         mask = self.mask_input(b, feats)
         alpha, fg = self.decomposition(b, mask)
         normal = self._normals(b, mask, alpha, fg, feats)
-        return self.net(b["rgb"], fg, alpha, normal, mask, feats), normal, mask, alpha, fg
+        return self.net(b.rgb, fg, alpha, normal, mask, feats), normal, mask, alpha, fg
 
     def loss(self, indices, generator):
         b = self.batch(indices, generator)
         gen, normal, mask, alpha, fg = self._forward(b)
         total, terms = losses.geosemtransnet_loss(
             gen,
-            image=b["rgb"],
+            image=b.rgb,
             normal=normal,
             mask=mask,
             alpha=alpha,
             foreground=fg,
-            opaque_rgb=b["opaque_rgb"],
+            opaque_rgb=b.opaque_rgb,
             weights=self.weights,
         )
         return total, {k: float(v.detach()) for k, v in terms.items()}
@@ -426,9 +430,9 @@ class GeoSemTransNetTask(StageTask):
         for b in self.val_batches():
             gen, normal, mask, alpha, fg = self._forward(b)
             k = len(gen)
-            l1 += float(losses.opaque_supervision_loss(gen, b["opaque_rgb"], b["mask"])) * k
+            l1 += float(losses.opaque_supervision_loss(gen, b.opaque_rgb, b.mask)) * k
             total, _ = losses.geosemtransnet_loss(
-                gen, image=b["rgb"], normal=normal, mask=mask, alpha=alpha, foreground=fg, weights=paper_weights
+                gen, image=b.rgb, normal=normal, mask=mask, alpha=alpha, foreground=fg, weights=paper_weights
             )
             paper += float(total) * k
             n += k
