@@ -80,10 +80,17 @@ def _first_bundled_sample() -> np.ndarray:
 
 
 def test_bf16_pipeline_agrees_with_fp32_on_the_embedded_weights():
+    """Every layer within a stated tolerance of fp32: bf16's 8-bit mantissa moves a mask's outline by
+    a pixel here and there, and the rest of the cascade by no more than that."""
     rgb = _first_bundled_sample()
     fp32 = GhostPipeline.from_pretrained()(rgb)
     bf16 = GhostPipeline.from_pretrained(bf16=True)(rgb)
     assert (fp32.mask == bf16.mask).mean() > 0.98
+    both = fp32.mask & bf16.mask
+    assert np.abs(fp32.alpha - bf16.alpha)[both].mean() < 0.02
+    assert np.abs(fp32.foreground - bf16.foreground)[both].mean() < 0.02
+    cos = np.clip((fp32.normal[both] * bf16.normal[both]).sum(-1), -1, 1)
+    assert np.degrees(np.arccos(cos)).mean() < 8.0  # mean angle between the two normal maps
     assert np.abs(fp32.composite - bf16.composite).mean() < 0.01
 
 
