@@ -5,8 +5,8 @@ ground truth, all with the run's single K) onto a strided pixel grid that keeps 
 ``MAX_CLOUD_POINTS`` points. ``style_cloud`` then applies the 3D panel's settings (colour, mask-only,
 confidence, and the display budget of ``shown_points`` per cloud) without touching the geometry, so
 moving a slider costs no back-projection, and ``draw_clouds`` puts the result in the scene, side by
-side along x, each with its camera frustum drawn with the true vertical field of view and textured by
-the image its depth came from.
+side along x, each with its camera frustum drawn with the true vertical field of view, as a wireframe:
+an image plane would hide the near part of the cloud it sits in front of.
 
 The scene's frame is the OpenCV camera frame (x right, y down, z forward), with "up" set to -y.
 """
@@ -16,7 +16,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from ghost import geometry
@@ -24,7 +23,6 @@ from ghost.visualize import colormap, to_uint8
 from ghost_viz.state import CLOUD_TITLES, CLOUDS, RunResult, ViewSettings
 
 MAX_CLOUD_POINTS = 320_000  # a 640x480 photo keeps every pixel; 1280x720 keeps every second one
-FRUSTUM_TEXTURE_WIDTH = 256
 MASK_COLOUR = np.array([255, 40, 200], np.uint8)
 
 
@@ -38,7 +36,6 @@ class Cloud:
     mask: np.ndarray  # (N,) bool: the run's object mask
     error: np.ndarray | None  # (N,) |depth - gt| in metres (NaN where gt is invalid), or None
     confidence: np.ndarray | None  # (N,) larger = more certain, or None
-    texture: np.ndarray  # small uint8 image for the frustum
     K: np.ndarray
     size: tuple[int, int]  # (H, W) of the depth map
     stride: int
@@ -51,12 +48,6 @@ def grid_stride(size: tuple[int, int], max_points: int = MAX_CLOUD_POINTS) -> in
     while math.ceil(h / stride) * math.ceil(w / stride) > max_points:
         stride += 1
     return stride
-
-
-def _texture(image: np.ndarray) -> np.ndarray:
-    h, w = image.shape[:2]
-    tw = min(FRUSTUM_TEXTURE_WIDTH, w)
-    return cv2.resize(to_uint8(image), (tw, max(1, round(h * tw / w))), interpolation=cv2.INTER_AREA)
 
 
 def build_clouds(result: RunResult, *, max_points: int = MAX_CLOUD_POINTS) -> tuple[dict[str, Cloud], list[str]]:
@@ -99,7 +90,6 @@ def build_clouds(result: RunResult, *, max_points: int = MAX_CLOUD_POINTS) -> tu
             mask=mask[grid][valid],
             error=error,
             confidence=confidence,
-            texture=_texture(images[name]),
             K=K,
             size=(h, w),
             stride=stride,
@@ -185,8 +175,6 @@ def draw_clouds(scene, clouds: dict[str, Cloud], view: ViewSettings) -> tuple[di
             fov=vertical_fov(cloud.K, h),
             aspect=w / h,
             scale=0.15 * float(depth),
-            image=cloud.texture,
-            format="jpeg",
             color=(90, 90, 90),
             thickness=0.004 * float(depth),
             visible=view.frustums,
