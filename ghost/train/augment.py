@@ -58,8 +58,8 @@ class TrainBatch:
 
     def __getitem__(self, items: slice) -> TrainBatch:
         """The frames ``items`` of every field (a batch of validation frames)."""
-        return TrainBatch(**{f.name: None if v is None else v[items] for f in dataclasses.fields(self)
-                             for v in [getattr(self, f.name)]})  # fmt: skip
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return TrainBatch(**{name: None if v is None else v[items] for name, v in values.items()})
 
 
 def augment_batch(
