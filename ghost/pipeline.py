@@ -284,18 +284,20 @@ class GhostPipeline:
         size = rgb.shape[:2]
         log = StageLog(on_stage)
         rgb_full = _to_tensor(rgb)
+        # A given mask and given normals at the photo's size, as tensors once for both resolutions.
+        given_mask = None if mask is None else _to_tensor(np.asarray(mask, dtype=bool).astype(np.float32)) > 0.5
+        given_normals = None if normals is None else _to_tensor(normals)
         with self._precision():
-            small = self._run_stages(rgb, rgb_full, mask, normals, skip, log)
+            small = self._run_stages(rgb, rgb_full, mask, normals, skip, log, given_mask, given_normals)
 
         # Back to the photo's size: the mask and the given normals at their own resolution.
-        if mask is None:
+        if given_mask is None:
             full_prob = _resize(small.mask_prob, size)
             full_mask = full_prob > self.mask_threshold
         else:
-            full_mask = _to_tensor(np.asarray(mask, dtype=bool).astype(np.float32)) > 0.5
-            full_prob = full_mask.float()
+            full_mask, full_prob = given_mask, given_mask.float()
         inside = full_mask.float()
-        normal_full = _to_tensor(normals) if normals is not None else _unit(_resize(small.normal.float(), size))
+        normal_full = given_normals if given_normals is not None else _unit(_resize(small.normal.float(), size))
         textured = _resize(small.textured.float(), size).clamp(0, 1)
         composite = torch.where(full_mask, textured, rgb_full)
         return GhostLayers(
@@ -324,9 +326,12 @@ class GhostPipeline:
         normals: np.ndarray | None,
         skip: Collection[str],
         log: StageLog,
+        given_mask: torch.Tensor | None,
+        given_normals: torch.Tensor | None,
     ) -> ModelSizeLayers:
         """The backbone and the four stages at the model size, each reused from the stage cache when
-        its inputs are those of a recent run. Call it under the pipeline's precision."""
+        its inputs are those of a recent run; ``mask`` and ``normals`` (the arrays, for the cache keys)
+        are ``given_mask`` and ``given_normals``. Call it under the pipeline's precision."""
         # Each key names everything the stage's outputs depend on, upstream choices included (the
         # precision is fixed per pipeline, and so is every cache).
         image_key = (_digest(rgb), self.model_size)
@@ -339,13 +344,12 @@ class GhostPipeline:
         image = _resize(rgb_full, self.model_size).clamp(0, 1)
         features = stage("backbone", image_key, lambda: self.backbone(image))
         prob = None
-        if mask is None:
+        if given_mask is None:
             prob = stage("transdino", image_key, lambda: self.segment(rgb_full, image, features))
             mask_small = (_resize(prob, self.model_size) > self.mask_threshold).float()
         else:
             overrides["transdino"] = "given"
-            given = _to_tensor(np.asarray(mask, dtype=bool).astype(np.float32)) > 0.5
-            mask_small = (_resize(given.float(), self.model_size) > 0.5).float()
+            mask_small = (_resize(given_mask.float(), self.model_size) > 0.5).float()
 
         if "transdecomp" in skip:
             overrides["transdecomp"] = "skipped"
@@ -355,9 +359,9 @@ class GhostPipeline:
                 "transdecomp", decomp_key, lambda: self.networks["transdecomp"](image, mask_small)
             )
 
-        if normals is not None:
+        if given_normals is not None:
             overrides["dafnet"] = "given"
-            normal = _unit(_resize(_to_tensor(normals), self.model_size))
+            normal = _unit(_resize(given_normals, self.model_size))
             kappa = torch.zeros_like(mask_small)
         elif "dafnet" in skip:
             overrides["dafnet"] = "skipped"
