@@ -41,13 +41,18 @@ def preset_config(
     )
 
 
-def backbone_fields(name: str, dino_dim: int, layer_dims: tuple[int, ...] | None = None) -> dict[str, Any]:
+def backbone_field_names(name: str) -> tuple[str, ...]:
     """The config fields of stage ``name`` that its backbone fixes, not the architecture's choice:
     fine-tuning onto another backbone changes them and re-initialises ``DINO_READERS``."""
     fields = {f.name for f in dataclasses.fields(NETWORK_CLASSES[name][0])}
+    return tuple(key for key in ("dino_dim", "dino_layer_dims") if key in fields)
+
+
+def backbone_fields(name: str, dino_dim: int, layer_dims: tuple[int, ...] | None = None) -> dict[str, Any]:
+    """The values of :func:`backbone_field_names` for a backbone of ``dino_dim`` and ``layer_dims``."""
     uniform = layer_dims is None or set(layer_dims) == {dino_dim}
     values = {"dino_dim": dino_dim, "dino_layer_dims": None if uniform else tuple(layer_dims)}
-    return {key: value for key, value in values.items() if key in fields}
+    return {key: values[key] for key in backbone_field_names(name)}
 
 
 # The submodules of each stage that read the backbone's features directly.

@@ -39,7 +39,14 @@ from ghost.checkpoint import (
     save_module,
     save_stages,
 )
-from ghost.models.registry import DINO_READERS, NETWORKS, backbone_fields, build_network, preset_config
+from ghost.models.registry import (
+    DINO_READERS,
+    NETWORKS,
+    backbone_field_names,
+    backbone_fields,
+    build_network,
+    preset_config,
+)
 from ghost.models.transdecomp import reconstruct
 from ghost.pipeline import MASK_THRESHOLD  # validation cuts at the pipeline's default, whatever a manifest ships
 from ghost.train.augment import (
@@ -467,7 +474,7 @@ def make_task(args, train_cache, val_cache) -> StageTask:
         # Fine-tuning keeps the architecture it starts from; --config still changes a field on top.
         # The backbone's fields come from the backbone trained on (see _load_init).
         init_config = read_run_stage_info(args.init, args.stage)["config"]
-        fixed = backbone_fields(args.stage, 0)
+        fixed = backbone_field_names(args.stage)
         kept = {k: v for k, v in init_config.items() if k not in INIT_ONLY_FIELDS and k not in fixed}
         overrides = {**kept, **overrides}
     kwargs = dict(
@@ -525,7 +532,7 @@ def _load_init(task: StageTask, stage: str, init: Path, init_config: dict, overr
         if overrides.get(field) and not init_config.get(field)
     ]
     new_config = dataclasses.asdict(task.net.config)
-    if any(_as_list(init_config.get(k)) != _as_list(new_config[k]) for k in backbone_fields(stage, 0)):
+    if any(_as_list(init_config.get(k)) != _as_list(new_config[k]) for k in backbone_field_names(stage)):
         keep_init += DINO_READERS[stage]
     for name, module in task.trainable.items():
         load_module(module, init / f"{name}.safetensors", keep_init=tuple(keep_init) if name == stage else ())
