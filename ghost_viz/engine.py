@@ -77,7 +77,7 @@ def align_shown(
     for name, target in targets.items():
         shown = depths[name]
         try:
-            aligned, s, t = geometry.align_depth(shown.depth, target, ~mask & (target > 0), mode=mode)
+            aligned, s, t = geometry.align_depth(shown.depth, target, ~mask, mode=mode)  # skips depth 0 itself
         except ValueError as error:
             notes.append(f"{name} depth not aligned: {error}")
             return depths, "none"
