@@ -109,39 +109,32 @@ def test_bf16_autocast_runs(tmp_path):
     _check_layers(layers, 96, 128)
 
 
-def test_manifest_model_size_is_used(tmp_path):
+def _random_weights_with(tmp_path, name: str, **run_settings):
+    """Random lite weights re-saved with the manifest's run-time settings (model_size, mask_size, ...)."""
     from ghost.checkpoint import load_stages, save_stages
 
     backbone, networks, manifest = load_stages(init_weights(tmp_path / "w", size="lite"))
-    root = save_stages(
-        tmp_path / "w128",
+    return save_stages(
+        tmp_path / name,
         size="lite",
         backbone_spec=manifest.backbone,
         backbone=backbone,
         networks=networks,
         provenance=manifest.provenance,
-        model_size=(128, 160),
+        **run_settings,
     )
+
+
+def test_manifest_model_size_is_used(tmp_path):
+    root = _random_weights_with(tmp_path, "w128", model_size=(128, 160))
     layers = GhostPipeline.from_pretrained(root)(np.random.default_rng(4).random((90, 120, 3), dtype=np.float32))
     assert layers.model_size == (128, 160)
     assert layers.composite.shape == (90, 120, 3)
 
 
 def test_manifest_mask_size_mirror_and_threshold_reach_transdino(tmp_path):
-    from ghost.checkpoint import load_stages, save_stages
-
-    backbone, networks, manifest = load_stages(init_weights(tmp_path / "w", size="lite"))
-    root = save_stages(
-        tmp_path / "wm",
-        size="lite",
-        backbone_spec=manifest.backbone,
-        backbone=backbone,
-        networks=networks,
-        provenance=manifest.provenance,
-        model_size=(128, 160),
-        mask_size=(192, 224),
-        mirror_mask=True,
-        mask_threshold=0.9,
+    root = _random_weights_with(
+        tmp_path, "wm", model_size=(128, 160), mask_size=(192, 224), mirror_mask=True, mask_threshold=0.9
     )
     pipeline = GhostPipeline.from_pretrained(root)
     seen = []
@@ -159,15 +152,7 @@ def test_manifest_mask_size_mirror_and_threshold_reach_transdino(tmp_path):
     assert np.allclose(mirrored.mask_prob, layers.mask_prob[:, ::-1], atol=1e-5)
 
     # A manifest with a threshold that cannot cut a probability is refused when it loads.
-    bad = save_stages(
-        tmp_path / "bad",
-        size="lite",
-        backbone_spec=manifest.backbone,
-        backbone=backbone,
-        networks=networks,
-        provenance=manifest.provenance,
-        mask_threshold=1.5,
-    )
+    bad = _random_weights_with(tmp_path, "bad", mask_threshold=1.5)
     with pytest.raises(ValueError, match="mask_threshold must lie strictly between 0 and 1"):
         GhostPipeline.from_pretrained(bad)
 
