@@ -79,6 +79,28 @@ def layer_images(layers: GhostLayers) -> dict[str, np.ndarray]:
     }
 
 
+OUTLINE_COLOUR = (255, 40, 200)  # magenta: no photo, normal map or turbo ramp uses it
+
+
+def outline(image: np.ndarray, mask: np.ndarray, *, colour: tuple[int, int, int] = OUTLINE_COLOUR) -> np.ndarray:
+    """``image`` (H, W, 3) uint8 with the boundary of ``mask`` (H, W) drawn on it, about 1/250 of its size thick."""
+    out = np.ascontiguousarray(image[..., :3]).copy()
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    thickness = max(1, round(min(out.shape[:2]) / 250))
+    cv2.drawContours(out, contours, -1, colour, thickness, cv2.LINE_AA)
+    return out
+
+
+def difference(before: np.ndarray, after: np.ndarray) -> np.ndarray:
+    """Where and how much ``after`` repaints ``before`` (both [0, 1] RGB): the per-pixel colour distance.
+
+    The scale is fixed, 0 to 1 (one channel's full swing; larger distances saturate), so that two runs'
+    pictures compare.
+    """
+    distance = np.linalg.norm(np.asarray(after, np.float32) - np.asarray(before, np.float32), axis=-1)
+    return colormap(distance, vmin=0.0, vmax=1.0, cmap=cv2.COLORMAP_INFERNO)
+
+
 def caption(image: np.ndarray, text: str, *, band: int = 28) -> np.ndarray:
     """Put ``text`` in a white band under ``image``."""
     h, w = image.shape[:2]

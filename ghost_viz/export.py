@@ -1,4 +1,4 @@
-"""Downloads: the paper-style figure, each cloud as PLY/GLB, the layers as NPZ. All return bytes.
+"""Downloads: each cloud as PLY/GLB, the layers as NPZ (the figure: ``ghost_viz.figure``). All return bytes.
 
 Nothing here touches the disk under a name the user chose: point clouds go through a private
 temporary folder (open3d and trimesh write to paths) and the browser gets a fixed, safe file name.
@@ -11,14 +11,11 @@ import re
 import tempfile
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from ghost import geometry
 from ghost.data.io import strict_json
-from ghost.visualize import caption, figure_strip, strip
-from ghost_viz.panels import depth_pictures
-from ghost_viz.state import CLOUD_TITLES, RunResult
+from ghost_viz.state import RunResult
 
 
 def safe_stem(name: str, fallback: str = "frame") -> str:
@@ -26,41 +23,6 @@ def safe_stem(name: str, fallback: str = "frame") -> str:
     stem = re.sub(r"[^A-Za-z0-9._-]+", "_", name.replace("\\", "/").split("/")[-1]).strip("._")
     stem = re.sub(r"\.(png|jpe?g|webp|exr)$", "", stem, flags=re.IGNORECASE)
     return (stem or fallback)[:64]
-
-
-def encode_png(image: np.ndarray) -> bytes:
-    ok, buffer = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(image[..., :3]), cv2.COLOR_RGB2BGR))
-    if not ok:
-        raise RuntimeError("PNG encoding failed")
-    return buffer.tobytes()
-
-
-def _pad_to_width(image: np.ndarray, width: int) -> np.ndarray:
-    h, w = image.shape[:2]
-    if w >= width:
-        return image
-    out = np.full((h, width, 3), 255, np.uint8)
-    out[:, (width - w) // 2 : (width - w) // 2 + w] = image
-    return out
-
-
-def figure(result: RunResult, renders: dict[str, np.ndarray], *, height: int = 192) -> np.ndarray:
-    """The paper's Fig. 1 layout: the layer strip on top, then the depth maps and the cloud renders."""
-    rows = [figure_strip(result.layers, height=height)]
-    pictures, _ = depth_pictures(result)
-    depth_keys = [k for k in ("depth_raw", "depth_ghost", "depth_gt") if k in pictures]
-    titles = {"depth_raw": "Depth: raw", "depth_ghost": "Depth: GHOST", "depth_gt": "Depth: ground truth"}
-    second = [pictures[k] for k in depth_keys] + [renders[name][..., :3] for name in renders]
-    captions = [titles[k] for k in depth_keys] + [f"3D: {CLOUD_TITLES[name]}" for name in renders]
-    rows.append(strip(second, captions, height=round(height * 1.5)))
-    width = max(r.shape[1] for r in rows)
-    gap = np.full((8, width, 3), 255, np.uint8)
-    out = np.concatenate([_pad_to_width(rows[0], width), gap, _pad_to_width(rows[1], width)], axis=0)
-    if result.metrics:
-        raw, ghost = result.metrics["raw"], result.metrics["ghost"]
-        text = f"RMSE in mask: raw {raw['rmse']:.3f} m, GHOST {ghost['rmse']:.3f} m"
-        out = caption(out, text, band=32)
-    return out
 
 
 def full_cloud(result: RunResult, name: str) -> tuple[np.ndarray, np.ndarray]:

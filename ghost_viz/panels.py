@@ -7,25 +7,41 @@ tab's widgets, images and notifications are never broadcast to another tab. The 
 
 from __future__ import annotations
 
+import base64
+import html
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 import viser
 
-from ghost.visualize import FIG1_CAPTIONS, colormap, layer_images
+from ghost.visualize import FIG1_CAPTIONS, colormap, difference, layer_images, outline
 from ghost_viz.scene import MAX_CLOUD_POINTS
 from ghost_viz.state import ALIGN_CHOICES, CLOUD_TITLES, CLOUDS, RunResult, ViewSettings
 
-GUI_IMAGE_WIDTH = 320  # layer thumbnails are sent at this width; the figure export uses full size
-LAYER_KEYS = ("rgb", "mask", "alpha", "foreground", "normal", "confidence", "textured", "composite")
+GUI_IMAGE_WIDTH = 640  # the Layers grid's pictures: small in the grid, sharp when one is enlarged
+LAYER_KEYS = ("rgb", "mask", "alpha", "foreground", "normal", "confidence", "textured", "composite", "difference")
 DEPTH_KEYS = ("depth_raw", "depth_ghost", "depth_gt", "error_raw", "error_ghost")
-TITLES = dict(zip(LAYER_KEYS, FIG1_CAPTIONS, strict=True)) | {
-    "depth_raw": "Depth from the raw photo", "depth_ghost": "Depth from the GHOST image",
-    "depth_gt": "Ground-truth depth", "error_raw": "|error| raw", "error_ghost": "|error| GHOST",
+TITLES = dict(zip(LAYER_KEYS, (*FIG1_CAPTIONS, "|Composite - RGB|"), strict=True)) | {
+    "depth_raw": "Depth: raw photo", "depth_ghost": "Depth: GHOST image",
+    "depth_gt": "Depth: ground truth", "error_raw": "|error|: raw", "error_ghost": "|error|: GHOST",
 }  # fmt: skip
+# The Layers grid: two columns of thumbnails; a click (focus) shows one over the page, a click elsewhere
+# puts it back. Plain CSS, so that enlarging costs no round trip to the server.
+LAYERS_GRID_CSS = """<style>
+.ghost-layers { display: grid; grid-template-columns: repeat(2, minmax(0, 1fr)); gap: 6px 8px; }
+.ghost-layers figure { margin: 0; }
+.ghost-layers img { width: 100%; display: block; cursor: zoom-in; border-radius: 2px; }
+.ghost-layers img:focus {
+  position: fixed; z-index: 10000; left: 50%; top: 50%; transform: translate(-50%, -50%);
+  width: auto; height: auto; max-width: 92vw; max-height: 88vh; cursor: zoom-out; outline: none;
+  box-shadow: 0 0 0 100vmax rgba(0, 0, 0, 0.6);
+}
+.ghost-layers figcaption { font-size: 0.75em; text-align: center; line-height: 1.3; margin-top: 1px; }
+</style>"""
 INTRINSICS_CHOICES = ("auto", "frame", "model", "fov")
 PHOTO_MIME = "image/png,image/jpeg,image/webp,.exr,.png,.jpg,.jpeg,.webp"
+MAX_DPI = 600  # of an exported figure: 9,600 px across at 16 in
 
 
 @dataclass
@@ -46,7 +62,7 @@ class InputPanel:
 
 @dataclass
 class LayerPanel:
-    images: dict[str, viser.GuiImageHandle]
+    grid: viser.GuiHtmlHandle  # every layer, the depth maps and the error maps, as one grid
     scale: viser.GuiMarkdownHandle
 
 
@@ -56,11 +72,12 @@ class ViewPanel:
     color_by: viser.GuiDropdownHandle
     mask_only: viser.GuiCheckboxHandle
     min_confidence: viser.GuiSliderHandle
-    spacing: viser.GuiSliderHandle
+    gap: viser.GuiSliderHandle
     shown_points: viser.GuiSliderHandle
     show: dict[str, viser.GuiCheckboxHandle]
     frustums: viser.GuiCheckboxHandle
     reset_view: viser.GuiButtonHandle
+    focus_glass: viser.GuiButtonHandle
     note: viser.GuiMarkdownHandle
 
 
@@ -75,7 +92,9 @@ class DebugPanel:
 
 @dataclass
 class ExportPanel:
-    figure: viser.GuiButtonHandle
+    figure_dpi: viser.GuiSliderHandle
+    figure_png: viser.GuiButtonHandle
+    figure_pdf: viser.GuiButtonHandle
     cloud_format: viser.GuiDropdownHandle
     clouds: dict[str, viser.GuiButtonHandle]
     layers: viser.GuiButtonHandle
@@ -92,21 +111,14 @@ class Panels:
     export: ExportPanel
 
 
-def _blank() -> np.ndarray:
-    return np.full((24, 32, 3), 235, np.uint8)
-
-
 def make_panels(gui: viser.GuiApi, *, frames: list[str], view: ViewSettings, fov_deg: float) -> Panels:
     """Build one tab's GUI in ``gui`` (a ``client.gui``): one tab of the tab group per panel."""
     tabs = gui.add_tab_group()
     with tabs.add_tab("Input", viser.Icon.PHOTO):
         inputs = _input_panel(gui, frames, fov_deg)
     with tabs.add_tab("Layers", viser.Icon.STACK_2):
+        grid = gui.add_html(layers_html({}))
         scale = gui.add_markdown("")
-        images = {
-            key: gui.add_image(_blank(), label=TITLES[key], format="jpeg", jpeg_quality=85)
-            for key in LAYER_KEYS + DEPTH_KEYS
-        }
     with tabs.add_tab("3D", viser.Icon.CUBE):
         view_panel = _view_panel(gui, view)
     with tabs.add_tab("Debug", viser.Icon.BUG):
@@ -129,7 +141,7 @@ def make_panels(gui: viser.GuiApi, *, frames: list[str], view: ViewSettings, fov
     with tabs.add_tab("Export", viser.Icon.DOWNLOAD):
         export = _export_panel(gui)
     return Panels(
-        input=inputs, layers=LayerPanel(images, scale), view=view_panel, debug=debug, metrics=metrics, export=export
+        input=inputs, layers=LayerPanel(grid, scale), view=view_panel, debug=debug, metrics=metrics, export=export
     )
 
 
@@ -183,7 +195,14 @@ def _view_panel(gui: viser.GuiApi, view: ViewSettings) -> ViewPanel:
     min_confidence = gui.add_slider(
         "Drop least confident (%)", min=0.0, max=95.0, step=5.0, initial_value=view.min_confidence
     )
-    spacing = gui.add_slider("Distance between clouds (m)", min=0.0, max=3.0, step=0.05, initial_value=view.spacing)
+    gap = gui.add_slider(
+        "Gap between clouds (m)",
+        min=0.0,
+        max=2.0,
+        step=0.01,
+        initial_value=0.1 if view.gap is None else view.gap,
+        hint="Clouds stand in a row by their extents; this is the space between neighbours",
+    )
     shown_points = gui.add_slider(
         "Points shown per cloud (k)",
         min=10,
@@ -194,24 +213,25 @@ def _view_panel(gui: viser.GuiApi, view: ViewSettings) -> ViewPanel:
     )
     show = {name: gui.add_checkbox(f"Show {CLOUD_TITLES[name]}", view.show[name]) for name in CLOUDS}
     frustums = gui.add_checkbox("Camera frustums", view.frustums)
-    reset_view = gui.add_button("Reset view", icon=viser.Icon.FOCUS_CENTERED)
+    reset_view = gui.add_button("Reset view", icon=viser.Icon.FOCUS_CENTERED, hint="every cloud, from above")
+    focus_glass = gui.add_button("Focus on glass", icon=viser.Icon.ZOOM_IN, hint="the object mask's region, all clouds")
     note = gui.add_markdown("")
     return ViewPanel(
-        point_size, color_by, mask_only, min_confidence, spacing, shown_points, show, frustums, reset_view, note
-    )
+        point_size, color_by, mask_only, min_confidence, gap, shown_points, show, frustums, reset_view, focus_glass,
+        note,
+    )  # fmt: skip
 
 
 def _export_panel(gui: viser.GuiApi) -> ExportPanel:
-    figure = gui.add_button(
-        "Figure (PNG)",
-        icon=viser.Icon.PHOTO,
-        hint="the layer strip plus renders of the clouds from the current view",
-    )
+    hint = "layers, depth maps with colour bars, each cloud with a close-up of its glass, metrics"
+    figure_dpi = gui.add_slider("Figure DPI", min=72, max=MAX_DPI, step=1, initial_value=200)
+    figure_png = gui.add_button("Figure (PNG)", icon=viser.Icon.PHOTO, hint=hint)
+    figure_pdf = gui.add_button("Figure (PDF)", icon=viser.Icon.FILE_VECTOR, hint=hint + "; text and lines as vectors")
     cloud_format = gui.add_dropdown("Point-cloud format", ("ply", "glb"), initial_value="ply")
     clouds = {name: gui.add_button(f"Cloud: {CLOUD_TITLES[name]}", icon=viser.Icon.CLOUD_DOWNLOAD) for name in CLOUDS}
     layers = gui.add_button("Layers (NPZ)", icon=viser.Icon.FILE_ZIP)
     recording = gui.add_button("Session recording (.rrd)", icon=viser.Icon.MOVIE)
-    return ExportPanel(figure, cloud_format, clouds, layers, recording)
+    return ExportPanel(figure_dpi, figure_png, figure_pdf, cloud_format, clouds, layers, recording)
 
 
 def _thumb(image: np.ndarray, width: int = GUI_IMAGE_WIDTH) -> np.ndarray:
@@ -221,34 +241,85 @@ def _thumb(image: np.ndarray, width: int = GUI_IMAGE_WIDTH) -> np.ndarray:
     return cv2.resize(image, (width, max(1, round(h * width / w))), interpolation=cv2.INTER_AREA)
 
 
-def depth_pictures(result: RunResult) -> tuple[dict[str, np.ndarray], str]:
-    """Depth and error maps with one colour scale for all depths and one for both errors; the scales' text."""
+@dataclass(frozen=True)
+class ScalarMap:
+    """A depth or error map (metres, NaN where there is none) and the colour scale it is shown with."""
+
+    values: np.ndarray
+    lo: float
+    hi: float
+
+
+def _valid(depth: np.ndarray) -> np.ndarray:
+    return np.where(np.isfinite(depth) & (depth > 0), depth, np.nan).astype(np.float32)
+
+
+def depth_maps(result: RunResult) -> dict[str, ScalarMap]:
+    """The depth maps, each on its own scale (its 2nd-98th percentile), and the error maps on one shared scale.
+
+    Own scales, because a relative model's depth or a far-off metric scale would otherwise be one flat colour
+    on the ground truth's scale; one error scale, because the errors are what raw and GHOST are compared by.
+    """
     gt = result.gt_depth
     maps = {"depth_raw": result.depths["raw"].depth, "depth_ghost": result.depths["ghost"].depth}
     if gt is not None:
         maps["depth_gt"] = gt
-    values = np.concatenate([m[np.isfinite(m) & (m > 0)] for m in maps.values()])
-    lo, hi = np.percentile(values, [2, 98]) if values.size else (0.0, 1.0)
-    pictures = {key: colormap(m, vmin=lo, vmax=hi, valid=m > 0) for key, m in maps.items()}
-    text = f"Depth colour scale (turbo): {lo:.2f} m → {hi:.2f} m, shared by every depth map."
+    out = {}
+    for key, depth in maps.items():
+        values = _valid(depth)
+        finite = values[np.isfinite(values)]
+        lo, hi = np.percentile(finite, [2, 98]) if finite.size else (0.0, 1.0)
+        out[key] = ScalarMap(values, float(lo), float(max(hi, lo + 1e-6)))
     if gt is not None:
-        errors = {}
-        for row in ("raw", "ghost"):
-            d = result.depths[row].depth
-            errors[f"error_{row}"] = np.where((gt > 0) & (d > 0), np.abs(d - gt), np.nan)
+        errors = {f"error_{row}": np.abs(_valid(result.depths[row].depth) - _valid(gt)) for row in ("raw", "ghost")}
         finite = np.concatenate([e[np.isfinite(e)] for e in errors.values()])
         emax = float(np.percentile(finite, 98)) if finite.size else 1.0
-        pictures.update({k: colormap(e, vmin=0.0, vmax=emax, valid=np.isfinite(e)) for k, e in errors.items()})
-        text += f" Error scale: 0 → {emax:.3f} m, shared by both error maps."
+        out.update({key: ScalarMap(e, 0.0, max(emax, 1e-6)) for key, e in errors.items()})
+    return out
+
+
+def depth_pictures(result: RunResult) -> tuple[dict[str, np.ndarray], str]:
+    """The depth and error maps in colour (turbo), and a line that gives each one's scale."""
+    maps = depth_maps(result)
+    pictures = {key: colormap(m.values, vmin=m.lo, vmax=m.hi, valid=np.isfinite(m.values)) for key, m in maps.items()}
+    depths = ", ".join(f"{TITLES[k].split(': ')[1]} {m.lo:.2f}-{m.hi:.2f} m" for k, m in maps.items() if "depth" in k)
+    text = f"Depth colour scales (turbo, each map its own): {depths}."
+    if "error_raw" in maps:
+        text += f" Both error maps: 0-{maps['error_raw'].hi:.3f} m."
     return pictures, text
 
 
 def gui_pictures(result: RunResult) -> tuple[dict[str, np.ndarray], str]:
-    """Every picture of the Layers tab (thumbnails) and the colour-scale text."""
-    pictures = dict(layer_images(result.layers))
+    """Every picture of the Layers grid (the mask outlined on the photo and the composite) and the scales' text."""
+    layers = result.layers
+    pictures = dict(layer_images(layers))
+    for key in ("rgb", "composite"):
+        pictures[key] = outline(pictures[key], layers.mask)
+    pictures["difference"] = difference(layers.rgb, layers.composite)
     depth, text = depth_pictures(result)
     pictures.update(depth)
     return {k: _thumb(v) for k, v in pictures.items()}, text
+
+
+def _data_uri(image: np.ndarray) -> str:
+    bgr = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2BGR)
+    ok, buffer = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 88])
+    if not ok:
+        raise RuntimeError("JPEG encoding failed")
+    return "data:image/jpeg;base64," + base64.b64encode(buffer.tobytes()).decode("ascii")
+
+
+def layers_html(pictures: dict[str, np.ndarray]) -> str:
+    """The Layers grid: a captioned thumbnail per picture, in the paper's order; click one to enlarge it."""
+    tiles = [
+        f'<figure data-layer="{key}"><img tabindex="0" alt="{html.escape(TITLES[key])}" src="{_data_uri(image)}">'
+        f"<figcaption>{html.escape(TITLES[key])}</figcaption></figure>"
+        for key in LAYER_KEYS + DEPTH_KEYS
+        if (image := pictures.get(key)) is not None
+    ]
+    if not tiles:
+        return "<p>No run yet.</p>"
+    return LAYERS_GRID_CSS + '<div class="ghost-layers">' + "".join(tiles) + "</div>"
 
 
 METRIC_ROWS = (

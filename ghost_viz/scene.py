@@ -4,9 +4,10 @@
 ground truth, all with the run's single K) onto a strided pixel grid that keeps at most
 ``MAX_CLOUD_POINTS`` points. ``style_cloud`` then applies the 3D panel's settings (colour, mask-only,
 confidence, and the display budget of ``shown_points`` per cloud) without touching the geometry, so
-moving a slider costs no back-projection, and ``draw_clouds`` puts the result in the scene, side by
-side along x, each with its camera frustum drawn with the true vertical field of view, as a wireframe:
-an image plane would hide the near part of the cloud it sits in front of.
+moving a slider costs no back-projection, and ``draw_clouds`` puts the result in the scene in a row
+along x, spaced by their extents (``ghost_viz.framing``) so that no two overlap, each with its camera
+frustum drawn with the true vertical field of view, as a wireframe: an image plane would hide the near
+part of the cloud it sits in front of.
 
 The scene's frame is the OpenCV camera frame (x right, y down, z forward), with "up" set to -y.
 """
@@ -20,6 +21,7 @@ import numpy as np
 
 from ghost import geometry
 from ghost.visualize import colormap, to_uint8
+from ghost_viz.framing import Box, auto_gap, box_of, side_by_side
 from ghost_viz.state import CLOUD_TITLES, CLOUDS, RunResult, ViewSettings
 
 MAX_CLOUD_POINTS = 320_000  # a 640x480 photo keeps every pixel; 1280x720 keeps every second one
@@ -134,33 +136,73 @@ def vertical_fov(K: np.ndarray, height: int) -> float:
     return 2.0 * math.atan2(height / 2.0, float(K[1, 1]))
 
 
-def cloud_offsets(names: list[str], spacing: float) -> dict[str, float]:
-    """x offset of each visible cloud's camera, centred on 0."""
-    return {name: (i - (len(names) - 1) / 2) * spacing for i, name in enumerate(names)}
+@dataclass(frozen=True)
+class CloudNodes:
+    """One cloud's viser handles: the frame it hangs from (at its camera), and what hangs from it."""
+
+    frame: object
+    points: object
+    frustum: object
+    label: object
 
 
-def draw_clouds(scene, clouds: dict[str, Cloud], view: ViewSettings) -> tuple[dict[str, object], dict[str, int]]:
-    """Put the clouds in ``scene`` (a tab's ``client.scene``); returns ({name: frame handle}, {name: points drawn}).
+@dataclass(frozen=True)
+class SceneLayout:
+    """What ``draw_clouds`` put in the scene, in world coordinates, for the camera presets and the tests."""
 
-    Nodes are reused by name, so a redraw replaces rather than accumulates (viser frees the old ones).
+    nodes: dict[str, CloudNodes]
+    drawn: dict[str, int]  # name -> points sent to the browser
+    boxes: dict[str, Box]  # visible clouds: the box of the points drawn
+    glass: dict[str, Box]  # visible clouds: the box of the points inside the object mask
+    labels: dict[str, np.ndarray]  # visible clouds: where the title sits
+    gap: float  # metres between neighbouring clouds
+
+    @property
+    def frames(self) -> dict[str, object]:
+        return {name: nodes.frame for name, nodes in self.nodes.items()}
+
+    def view_points(self, *, frustums: bool) -> np.ndarray:
+        """Points a camera must show to frame every visible cloud with its title (and its frustum)."""
+        parts = [b.corners() for b in self.boxes.values()] + [p[None] for p in self.labels.values()]
+        if frustums:
+            parts += [np.array([[float(self.frames[n].position[0]), 0.0, 0.0]]) for n in self.boxes]
+        return np.concatenate(parts) if parts else np.zeros((1, 3))
+
+    def glass_points(self) -> np.ndarray | None:
+        """The corners of every visible cloud's glass region, or None when no cloud has any."""
+        return np.concatenate([b.corners() for b in self.glass.values()]) if self.glass else None
+
+
+def _local_box(points: np.ndarray) -> Box:
+    """The bulk of a cloud in its own frame; a point a metre ahead when nothing is drawn."""
+    return box_of(points) or Box(np.array([-0.05, -0.05, 0.95]), np.array([0.05, 0.05, 1.05]))
+
+
+def draw_clouds(scene, clouds: dict[str, Cloud], view: ViewSettings) -> SceneLayout:
+    """Put the clouds in ``scene`` (a tab's ``client.scene``) in a row, ``view.gap`` apart, and say where.
+
+    Each visible cloud stands beside the previous one by the extent of what is drawn, so no two overlap
+    whatever their scales; its title sits above it. Nodes are reused by name, so a redraw replaces rather
+    than accumulates (viser frees the old ones).
     """
     error_max = error_scale(clouds)
-    order = [name for name in CLOUDS if name in clouds]
-    offsets = cloud_offsets(order, view.spacing)
-    frames, drawn = {}, {}
+    styled = {name: style_cloud(clouds[name], view, error_max=error_max) for name in CLOUDS if name in clouds}
+    local = {name: _local_box(points) for name, (points, _) in styled.items()}
+    visible = {name: box for name, box in local.items() if view.show.get(name, True)}
+    gap = auto_gap(visible) if view.gap is None else view.gap
+    offsets = side_by_side(visible, gap)
+    nodes, drawn, boxes, glass, labels = {}, {}, {}, {}, {}
     for name in CLOUDS:
         if name not in clouds:
             scene.remove_by_name(f"/clouds/{name}")  # a ground-truth cloud from the previous frame
             continue
-        cloud = clouds[name]
-        points, colours = style_cloud(cloud, view, error_max=error_max)
-        visible = view.show.get(name, True)
-        frames[name] = scene.add_frame(
-            f"/clouds/{name}", show_axes=False, position=(offsets[name], 0.0, 0.0), visible=visible
-        )
+        cloud, (points, colours), box = clouds[name], styled[name], local[name]
+        dx = offsets.get(name, 0.0)
+        frame = scene.add_frame(f"/clouds/{name}", show_axes=False, position=(dx, 0.0, 0.0), visible=name in visible)
+        drawn[name] = int(len(points))
         if len(points) == 0:  # viser wants at least one point; an empty view is a valid answer
             points, colours = np.zeros((1, 3), np.float32), np.zeros((1, 3), np.uint8)
-        scene.add_point_cloud(
+        cloud_handle = scene.add_point_cloud(
             f"/clouds/{name}/points",
             points,
             colours,
@@ -169,31 +211,23 @@ def draw_clouds(scene, clouds: dict[str, Cloud], view: ViewSettings) -> tuple[di
             point_shading="flat",
         )
         h, w = cloud.size
-        depth = np.median(cloud.points[:, 2]) if len(cloud.points) else 1.0
-        scene.add_camera_frustum(
+        depth = float(box.centre[2])
+        frustum = scene.add_camera_frustum(
             f"/clouds/{name}/frustum",
             fov=vertical_fov(cloud.K, h),
             aspect=w / h,
-            scale=0.15 * float(depth),
+            scale=0.15 * depth,
             color=(90, 90, 90),
-            thickness=0.004 * float(depth),
+            thickness=0.004 * depth,
             visible=view.frustums,
         )
-        scene.add_label(f"/clouds/{name}/label", CLOUD_TITLES[name], position=(0.0, -0.12 * float(depth), 0.0))
-        drawn[name] = int(len(points))
-    return frames, drawn
-
-
-def auto_spacing(clouds: dict[str, Cloud]) -> float:
-    """Distance between the clouds' cameras that keeps the clouds apart: 1.1 x the raw cloud's width."""
-    cloud = clouds.get("raw") or next(iter(clouds.values()), None)
-    if cloud is None or len(cloud.points) < 2:
-        return 0.6
-    lo, hi = np.percentile(cloud.points[:, 0], [1, 99])
-    return float(round(max(1.1 * (hi - lo), 0.05), 2))
-
-
-def scene_centre(clouds: dict[str, Cloud]) -> float:
-    """Median depth of the raw cloud (where the camera should look)."""
-    cloud = clouds.get("raw") or next(iter(clouds.values()), None)
-    return float(np.median(cloud.points[:, 2])) if cloud is not None and len(cloud.points) else 1.0
+        label = np.array([box.centre[0], box.lo[1] - 0.06 * max(box.size[1], 0.01), box.centre[2]])
+        title = scene.add_label(f"/clouds/{name}/label", CLOUD_TITLES[name], position=tuple(label))
+        nodes[name] = CloudNodes(frame, cloud_handle, frustum, title)
+        if name in visible:
+            boxes[name] = box.shifted(dx)
+            labels[name] = label + np.array([dx, 0.0, 0.0])
+            in_mask = box_of(cloud.points[cloud.mask]) if cloud.mask.any() else None
+            if in_mask is not None:
+                glass[name] = in_mask.shifted(dx)
+    return SceneLayout(nodes, drawn, boxes, glass, labels, gap)

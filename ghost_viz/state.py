@@ -84,7 +84,7 @@ class ViewSettings:
     color_by: ColorBy = "RGB"
     mask_only: bool = False
     min_confidence: float = 0.0  # percentile of points dropped by confidence, 0..100
-    spacing: float = 0.6  # metres between the clouds' cameras
+    gap: float | None = None  # metres between neighbouring clouds; None: a fifth of the widest (framing.auto_gap)
     # What the browser is sent per cloud: 80 k points are 1.2 MB, drawn in a second by a software
     # renderer; exports and recordings do not depend on it.
     shown_points: int = 80_000

@@ -18,6 +18,7 @@ import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import CancelledError
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -28,6 +29,8 @@ from ghost import geometry
 from ghost.data import Sample
 from ghost_viz import download, export, viser_internals
 from ghost_viz.engine import STAGE_LABELS
+from ghost_viz.figure import CloudRender, figure_bytes
+from ghost_viz.framing import fit_camera, oblique_direction
 from ghost_viz.inputs import (
     UploadError,
     decode_depth,
@@ -38,10 +41,10 @@ from ghost_viz.inputs import (
     parse_intrinsics,
     validate_intrinsics,
 )
-from ghost_viz.panels import Panels, gui_pictures, make_panels, metrics_markdown
+from ghost_viz.panels import Panels, gui_pictures, layers_html, make_panels, metrics_markdown
 from ghost_viz.rerun_log import TabRecording, recording_path
-from ghost_viz.scene import Cloud, auto_spacing, build_clouds, draw_clouds, scene_centre
-from ghost_viz.state import CLOUD_TITLES, CLOUDS, RunOptions, RunResult, TabState
+from ghost_viz.scene import Cloud, SceneLayout, build_clouds, draw_clouds
+from ghost_viz.state import CLOUD_TITLES, RunOptions, RunResult, TabState
 from ghost_viz.uploads import UploadLimits
 from ghost_viz.worker import QueueFull
 
@@ -50,9 +53,37 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-RENDER_SIZE = (360, 480)  # (H, W) of each cloud render in the figure export
+RENDER_SIZE = (480, 640)  # (H, W) of each cloud's render in the figure export
+GLASS_RENDER_SIZE = (360, 480)  # and of its close-up on the glass
+RENDER_FOV = math.radians(40.0)  # vertical; narrower than the browser's, so that perspective stays mild
 EXPECTED_STAGES = ("backbone", "transdino", "transdecomp", "dafnet", "geosemtransnet", "depth_raw", "depth_ghost")
 STEP_OF = {STAGE_LABELS[s]: i for i, s in enumerate(EXPECTED_STAGES)}  # progress-bar position of each stage
+
+
+def _lens(camera: Any) -> tuple[float, float]:
+    """The browser camera's (vertical FOV, aspect), rounded so that a resize, not float noise, changes it."""
+    fov, aspect = float(getattr(camera, "fov", 0.0) or 0.0), float(getattr(camera, "aspect", 0.0) or 0.0)
+    fov = fov if 0.05 < fov < 3.0 else math.radians(50.0)  # before the browser has said
+    aspect = aspect if 0.1 < aspect < 10.0 else 1.5
+    return round(fov, 2), round(aspect, 2)
+
+
+@dataclass(frozen=True)
+class AimedView:
+    """A view the app fitted: what it frames, for which lens, and where the camera was and went."""
+
+    points: np.ndarray
+    lens: tuple[float, float]
+    positions: tuple[np.ndarray, ...]  # where the fit put the camera, and where it was before
+
+    def untouched(self, camera: Any) -> bool:
+        """Whether the person has left the camera alone: it is where the fit put it, or where it was
+        before (a report the browser sent before the fit reached it)."""
+        here = getattr(camera, "position", None)
+        if here is None:
+            return True
+        size = float(np.ptp(self.points, axis=0).max()) or 1.0
+        return any(np.abs(np.asarray(here, float) - p).max() <= 1e-3 * size for p in self.positions)
 
 
 def _seconds(timings: dict[str, float]) -> str:
@@ -98,7 +129,7 @@ class Tab:
             max_bytes=app.max_recording_bytes,
         )
         self.clouds: dict[str, Cloud] = {}
-        self.frames: dict[str, Any] = {}
+        self.layout: SceneLayout | None = None  # where the last draw put the clouds
         self.last_timing: dict[str, float] = {}  # the latest upload-to-clouds latency, split by stage
         self.shown = threading.Condition()  # notified after every run shown (tests and benchmarks wait on it)
         self._queued = False
@@ -107,7 +138,7 @@ class Tab:
         self._redraw_wanted = False
         self._told_recording_full = False
         self._camera_set = False  # the view is aimed at the clouds once the browser reports its camera
-        self._auto_spacing = True  # until the user moves the distance slider
+        self._aimed: AimedView | None = None  # the last fitted view, while the person has not moved it
         # The OpenCV camera frame has y down; "up" is set on the camera only (see reset_camera), since a
         # scene-wide up direction that reaches the browser after the camera would rotate the view away.
         if hasattr(client.camera, "on_update"):
@@ -169,18 +200,20 @@ class Tab:
             p.view.color_by,
             p.view.mask_only,
             p.view.min_confidence,
-            p.view.spacing,
+            p.view.gap,
             p.view.shown_points,
             p.view.frustums,
             *p.view.show.values(),
         ):
             handle.on_update(g(self.on_view, "Cannot redraw"))
         p.view.reset_view.on_click(g(lambda _: self.reset_camera(), "Cannot reset the view"))
-        p.export.figure.on_click(g(self.on_export_figure, "Export failed"))
+        p.view.focus_glass.on_click(g(lambda _: self.focus_glass(), "Cannot focus on the glass"))
+        p.export.figure_png.on_click(g(functools.partial(self.on_export_figure, "png"), "Figure export failed"))
+        p.export.figure_pdf.on_click(g(functools.partial(self.on_export_figure, "pdf"), "Figure export failed"))
         for name, button in p.export.clouds.items():
-            button.on_click(g(functools.partial(self.on_export_cloud, name), "Export failed"))
-        p.export.layers.on_click(g(self.on_export_layers, "Export failed"))
-        p.export.recording.on_click(g(self.on_export_recording, "Export failed"))
+            button.on_click(g(functools.partial(self.on_export_cloud, name), "Cloud export failed"))
+        p.export.layers.on_click(g(self.on_export_layers, "Layers export failed"))
+        p.export.recording.on_click(g(self.on_export_recording, "Recording export failed"))
 
     # --- inputs --------------------------------------------------------------------------------
 
@@ -364,15 +397,13 @@ class Tab:
             else:
                 cloud_notes = []
             self.clouds = clouds
-            if self._auto_spacing:
-                self.state.view.spacing = auto_spacing(clouds)
-            self.frames, drawn = draw_clouds(self.client.scene, clouds, self.state.view)
+            self.layout = draw_clouds(self.client.scene, clouds, self.state.view)
             self.client.flush()
             timings["clouds"] = time.perf_counter() - start
             total = time.perf_counter() - t0 if t0 is not None else None
-            if not self._camera_set and self._camera_ready():
-                self.reset_camera()
-        self._panels_and_recording(result, clouds, cloud_notes, drawn, timings)
+            if (not self._camera_set or self._aimed is not None) and self._camera_ready():
+                self.reset_camera()  # the first run, or a new one while the fitted view is untouched
+        self._panels_and_recording(result, clouds, cloud_notes, self.layout, timings)
         if total is not None:
             self.last_timing = {"to_clouds": total, **timings}
         h, w = result.layers.input_size
@@ -393,16 +424,14 @@ class Tab:
         result: RunResult,
         clouds: dict[str, Cloud],
         cloud_notes: list[str],
-        drawn: dict[str, int],
+        layout: SceneLayout,
         timings: dict[str, float],
     ) -> None:
         """The panels (unless a newer run owns them) and the run's entry in the tab's recording."""
         with self._panel_lock:
             if self.state.result is result:  # else a newer run was drawn meanwhile and owns the panels
                 start = time.perf_counter()
-                self._update_panels(result, cloud_notes, drawn)
-                if self._auto_spacing:
-                    self.panels.view.spacing.value = min(self.state.view.spacing, self.panels.view.spacing.max)
+                self._update_panels(result, cloud_notes, layout)
                 timings["panels"] = time.perf_counter() - start
             start = time.perf_counter()
             if not self.recording.log_run(result, clouds) and not self._told_recording_full:
@@ -425,16 +454,11 @@ class Tab:
             note.body = _seconds({k: v for k, v in timings.items() if v >= 0.0005})
             note.loading, note.with_close_button, note.auto_close_seconds = False, True, 8.0
 
-    def _update_panels(self, result: RunResult, cloud_notes: list[str], drawn: dict[str, int]) -> None:
+    def _update_panels(self, result: RunResult, cloud_notes: list[str], layout: SceneLayout) -> None:
         p = self.panels
         pictures, scale_text = gui_pictures(result)
         with self.client.atomic():
-            for key, handle in p.layers.images.items():
-                if key in pictures:
-                    handle.image = pictures[key]
-                    handle.visible = True
-                else:
-                    handle.visible = False
+            p.layers.grid.content = layers_html(pictures)
             p.layers.scale.content = scale_text
             p.metrics.content = metrics_markdown(result)
             overrides = ", ".join(f"{k}: {v}" for k, v in result.layers.overrides.items()) or "none"
@@ -458,7 +482,7 @@ class Tab:
                 *[f"- {n}" for n in notes],
             ]
             p.input.status.content = "  \n".join(lines)
-            p.view.note.content = "Points: " + ", ".join(f"{CLOUD_TITLES[n]} {c:,}" for n, c in drawn.items())
+            self._show_layout(layout)
 
     # --- the 3D view ---------------------------------------------------------------------------
 
@@ -469,10 +493,9 @@ class Tab:
         v.color_by = p.color_by.value
         v.mask_only = bool(p.mask_only.value)
         v.min_confidence = float(p.min_confidence.value)
-        if event.client is not None and abs(float(p.spacing.value) - v.spacing) > 1e-6:
-            self._auto_spacing = False  # the person chose a distance: keep it across runs
-        if not self._auto_spacing:
-            v.spacing = float(p.spacing.value)
+        shown_gap = self.layout.gap if self.layout is not None else v.gap
+        if event.client is not None and (shown_gap is None or abs(float(p.gap.value) - shown_gap) > 1e-6):
+            v.gap = float(p.gap.value)  # the person chose a gap: keep it across runs
         v.frustums = bool(p.frustums.value)
         v.shown_points = int(np.clip(p.shown_points.value, 1, 1000)) * 1000
         v.show = {name: bool(box.value) for name, box in p.show.items()}
@@ -491,12 +514,18 @@ class Tab:
             while self._redraw_wanted:
                 self._redraw_wanted = False
                 if self.clouds:
-                    self.frames, drawn = draw_clouds(self.client.scene, self.clouds, self.state.view)
-                    self.panels.view.note.content = "Points: " + ", ".join(
-                        f"{CLOUD_TITLES[n]} {c:,}" for n, c in drawn.items()
-                    )
+                    self.layout = draw_clouds(self.client.scene, self.clouds, self.state.view)
+                    self._show_layout(self.layout)
         finally:
             self._draw_lock.release()
+
+    def _show_layout(self, layout: SceneLayout) -> None:
+        """The 3D panel's point counts, and the gap the layout chose while the person has not."""
+        counts = ", ".join(f"{CLOUD_TITLES[n]} {c:,}" for n, c in layout.drawn.items())
+        self.panels.view.note.content = f"Points: {counts}"
+        gap = self.panels.view.gap
+        if self.state.view.gap is None and abs(gap.value - layout.gap) > 1e-6:
+            gap.value = min(layout.gap, gap.max)
 
     def _camera_ready(self) -> bool:
         """Whether the browser has reported its camera (a view set before that is overwritten)."""
@@ -505,17 +534,40 @@ class Tab:
     def _on_camera(self, camera: Any) -> None:
         if not self._camera_set and self.clouds:
             self._guarded(lambda: self.reset_camera())()
+            return
+        aimed = self._aimed
+        if aimed is None:
+            return
+        if not aimed.untouched(camera):
+            self._aimed = None  # the person moved the view: it is theirs from now on
+        elif aimed.lens != _lens(camera):
+            self._guarded(lambda: self._aim(aimed.points))()  # the canvas changed shape: fit it again
+
+    def _aim(self, points: np.ndarray) -> None:
+        """Turn the browser's camera to look obliquely at ``points`` (N, 3), all of them in view."""
+        camera = self.client.camera
+        fov, aspect = _lens(camera)
+        pose = fit_camera(points, direction=oblique_direction(), fov_y=fov, aspect=aspect)
+        before = getattr(camera, "position", None)
+        camera.up_direction = (0.0, -1.0, 0.0)
+        camera.position = tuple(pose.position)
+        camera.look_at = tuple(pose.look_at)
+        positions = (pose.position,) if before is None else (pose.position, np.asarray(before, float))
+        self._aimed = AimedView(points, (fov, aspect), positions)
 
     def reset_camera(self) -> None:
-        """Look at all the clouds from behind and above their cameras (OpenCV frame, y down)."""
-        z = scene_centre(self.clouds)
-        width = self.state.view.spacing * max(len(self.clouds), 1)
-        distance = 0.6 * width + 0.2 * z  # fits the row of clouds in viser's default field of view
-        camera = self.client.camera
-        camera.up_direction = (0.0, -1.0, 0.0)
-        camera.position = (0.0, -0.3 * distance, z - 0.95 * distance)
-        camera.look_at = (0.0, 0.0, z)
+        """Look at every visible cloud, its title and its frustum from above, behind and to the left."""
+        if self.layout is None:
+            return
+        self._aim(self.layout.view_points(frustums=self.state.view.frustums))
         self._camera_set = True
+
+    def focus_glass(self) -> None:
+        """Frame the transparent objects' region of every visible cloud at once."""
+        points = self.layout.glass_points() if self.layout is not None else None
+        if points is None:
+            raise UploadError("no glass to focus on: this run's object mask is empty")
+        self._aim(points)
 
     # --- exports -------------------------------------------------------------------------------
 
@@ -529,28 +581,42 @@ class Tab:
         self.client.send_file_download(filename, data, save_immediately=True)
         self.notify("Download ready", f"{filename} ({len(data) / 2**20:.1f} MB)", seconds=5)
 
-    def render_clouds(self) -> dict[str, np.ndarray]:
-        """Each visible cloud rendered alone from the current view, moved to the centre (for the figure)."""
+    def _render(self, points: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+        """The browser's render of the scene from the oblique camera fitted to ``points`` (N, 3)."""
+        h, w = size
+        pose = fit_camera(points, direction=oblique_direction(), fov_y=RENDER_FOV, aspect=w / h, margin=0.96)
+        return self.client.get_render(h, w, wxyz=pose.wxyz, position=pose.position, fov=RENDER_FOV, timeout=20.0)
+
+    def render_clouds(self) -> dict[str, CloudRender]:
+        """Each visible cloud rendered alone, fitted to its frame, with a close-up of its glass (for the figure)."""
         renders = {}
         with self._draw_lock:
-            names = [n for n in CLOUDS if n in self.frames and self.state.view.show.get(n, True)]
-            saved = {n: (tuple(f.position), f.visible) for n, f in self.frames.items()}
+            layout = self.layout
+            if layout is None:
+                return renders
+            saved = {n: (c.frame.visible, c.frustum.visible, c.label.visible) for n, c in layout.nodes.items()}
             try:
-                for name in names:
-                    for other, frame in self.frames.items():
-                        frame.visible = other == name
-                    self.frames[name].position = (0.0, 0.0, 0.0)
-                    renders[name] = self.client.get_render(*RENDER_SIZE, timeout=20.0)
-                    self.frames[name].position = saved[name][0]
+                for nodes in layout.nodes.values():  # a frustum near the render's camera would hide its cloud
+                    nodes.frustum.visible = nodes.label.visible = False
+                for name in layout.boxes:
+                    for other, nodes in layout.nodes.items():
+                        nodes.frame.visible = other == name
+                    glass = layout.glass.get(name)
+                    renders[name] = CloudRender(
+                        view=self._render(layout.boxes[name].corners(), RENDER_SIZE),
+                        glass=None if glass is None else self._render(glass.corners(), GLASS_RENDER_SIZE),
+                    )
             finally:
-                for n, (position, visible) in saved.items():
-                    self.frames[n].position, self.frames[n].visible = position, visible
+                for n, (frame, frustum, label) in saved.items():
+                    nodes = layout.nodes[n]
+                    nodes.frame.visible, nodes.frustum.visible, nodes.label.visible = frame, frustum, label
         return renders
 
-    def on_export_figure(self, event: viser.GuiEvent) -> None:
+    def on_export_figure(self, fmt: str, event: viser.GuiEvent) -> None:
         result = self._result()
-        image = export.figure(result, self.render_clouds())
-        self._send(f"ghost-{export.safe_stem(result.sample.name)}-figure.png", export.encode_png(image))
+        dpi = int(self.panels.export.figure_dpi.value)
+        data = figure_bytes(result, self.render_clouds(), fmt=fmt, dpi=dpi)
+        self._send(f"ghost-{export.safe_stem(result.sample.name)}-figure.{fmt}", data)
 
     def on_export_cloud(self, name: str, event: viser.GuiEvent) -> None:
         result = self._result()
@@ -590,6 +656,6 @@ class Tab:
         self.app.queue.cancel_owner(self)
         self.app.decode_queue.cancel_owner(self)
         self.recording.close()
-        self.clouds, self.frames = {}, {}
+        self.clouds, self.layout = {}, None
         with self.shown:
             self.shown.notify_all()

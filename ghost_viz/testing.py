@@ -117,7 +117,7 @@ class FakeClient:
 
     def __post_init__(self) -> None:
         self.scene, self.gui = self.server.scene, self.server.gui
-        self.camera = SimpleNamespace(position=None, look_at=None, up_direction=None)
+        self.camera = SimpleNamespace(position=None, look_at=None, up_direction=None, fov=0.9, aspect=1.5)
 
     def add_notification(self, title: str, body: str, **kw: Any) -> FakeNotification:
         kw.pop("auto_close", None)

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from ghost import geometry
 from ghost.data import Sample
@@ -194,22 +195,57 @@ def test_clouds_are_capped_styled_and_drawn(truth_result):
 
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     try:
-        frames, drawn = scene.draw_clouds(server.scene, full, ViewSettings(spacing=0.5))
-        assert set(frames) == {"raw", "ghost", "gt"} and drawn["raw"] == H * W
-        assert np.allclose([f.position[0] for f in frames.values()], [-0.5, 0.0, 0.5])
+        layout = scene.draw_clouds(server.scene, full, ViewSettings(gap=0.5))
+        assert set(layout.frames) == {"raw", "ghost", "gt"} and layout.drawn["raw"] == H * W
+        boxes = [layout.boxes[n] for n in ("raw", "ghost", "gt")]
+        for left, right in zip(boxes, boxes[1:]):  # a row, half a metre apart, whatever each cloud's width
+            assert right.lo[0] - left.hi[0] == pytest.approx(0.5)
+        assert (boxes[0].lo[0] + boxes[-1].hi[0]) / 2 == pytest.approx(0.0, abs=1e-9)
+        assert set(layout.glass) == {"raw", "ghost", "gt"} and layout.glass["raw"].size[0] < boxes[0].size[0]
+        for name, label in layout.labels.items():  # each title above its own cloud
+            box = layout.boxes[name]
+            assert box.lo[0] < label[0] < box.hi[0] and label[1] < box.lo[1]
+        hidden = scene.draw_clouds(server.scene, full, ViewSettings(show={"raw": True, "ghost": False, "gt": True}))
+        assert set(hidden.boxes) == {"raw", "gt"} and not hidden.frames["ghost"].visible
+        assert hidden.gap == pytest.approx(round(0.2 * max(b.size[0] for b in hidden.boxes.values()), 2))
         del full["gt"]
-        frames, _ = scene.draw_clouds(server.scene, full, ViewSettings(spacing=0.5))
-        assert set(frames) == {"raw", "ghost"}
+        layout = scene.draw_clouds(server.scene, full, ViewSettings(gap=0.5))
+        assert set(layout.frames) == {"raw", "ghost"}
     finally:
         server.stop()
 
 
+def test_the_figure_is_a_paper_figure_at_any_dpi_and_as_a_pdf(truth_result):
+    from ghost_viz.figure import CloudRender, build_figure, figure_bytes
+
+    view = np.full((48, 64, 3), 255, np.uint8)
+    view[8:40, 8:56] = (40, 90, 200)
+    renders = {name: CloudRender(view, view[::2, ::2]) for name in ("raw", "ghost", "gt")}
+    small, large = (
+        Image.open(io.BytesIO(figure_bytes(truth_result, renders, fmt="png", dpi=dpi))) for dpi in (100, 200)
+    )
+    assert small.width == pytest.approx(1600, abs=2) and large.width == pytest.approx(3200, abs=4)
+    assert round(large.info["dpi"][0]) == 200  # the PNG says its resolution
+    pdf = figure_bytes(truth_result, renders, fmt="pdf", dpi=150)
+    assert pdf[:5] == b"%PDF-" and b"/Font" in pdf  # the text is type, not pixels
+    figure = build_figure(truth_result, renders, dpi=100)
+    labels = [ax.get_xlabel() for ax in figure.get_axes()]
+    assert labels.count("depth (m)") == 3 and labels.count("|depth - ground truth| (m)") == 1  # own bars, one shared
+    texts = [t.get_text() for ax in figure.get_axes() for t in ax.texts] + [
+        cell.get_text().get_text()
+        for ax in figure.get_axes()
+        for table in ax.tables
+        for cell in table.get_celld().values()
+    ]
+    assert "GHOST" in texts and any(t.startswith("RMSE") for t in texts)
+    insets = [inset for ax in figure.get_axes() for inset in ax.child_axes if inset.get_title() == "glass"]
+    assert len(insets) == 3
+    with pytest.raises(ValueError, match="DPI"):
+        figure_bytes(truth_result, renders, dpi=5000)
+
+
 def test_exports(truth_result):
     result = truth_result
-    render = np.full((60, 80, 3), 128, np.uint8)
-    figure = export.figure(result, {"raw": render, "ghost": render})
-    assert figure.ndim == 3 and figure.shape[1] > 8 * 100
-    assert export.encode_png(figure)[:8] == b"\x89PNG\r\n\x1a\n"
     ply = export.cloud_bytes(result, "ghost", "ply")
     assert ply.startswith(b"ply") and b"element vertex 12288" in ply[:400]
     assert export.cloud_bytes(result, "gt", "glb")[:4] == b"glTF"

@@ -51,10 +51,15 @@ def test_photo_upload_runs_and_shows_everything(tab):
     result = tab.state.result
     assert result is not None and result.sample.name == "glass" and result.layers.input_size == (60, 80)
     assert set(tab.clouds) == {"raw", "ghost"}  # no ground truth yet
-    assert tab.frames["raw"].position[0] < tab.frames["ghost"].position[0]
+    boxes = tab.layout.boxes  # side by side, apart, by what is drawn
+    assert boxes["raw"].hi[0] < boxes["ghost"].lo[0]
+    assert tab.layout.frames["raw"].position[0] < tab.layout.frames["ghost"].position[0]
     assert {"decode", "backbone", "depth_raw", "depth_ghost", "clouds"} <= set(tab.last_timing)
     assert tab.last_timing["to_clouds"] > 0
-    assert p.layers.images["composite"].visible and not p.layers.images["depth_gt"].visible
+    grid = p.layers.grid.content
+    for key in ("rgb", "mask", "composite", "difference", "depth_raw", "depth_ghost"):
+        assert f'data-layer="{key}"' in grid, key
+    assert 'data-layer="depth_gt"' not in grid and grid.count("data:image/jpeg;base64,") == 11
     assert "No ground truth" in p.metrics.content
     done = [n for n in tab.client.notifications if n.title.startswith("Done")]
     assert done and "TransDINO" in done[-1].body and not done[-1].loading
@@ -87,7 +92,8 @@ def test_ground_truth_uploads_add_metrics_without_rerunning_the_models(tab):
     _upload(tab, p.input.depth, "depth.npy", depth.getvalue(), tab._guarded(tab.on_depth))
     result = tab.state.result
     assert result.metrics is not None and result.recomputed == ()
-    assert "gt" in tab.clouds and p.layers.images["error_ghost"].visible
+    assert "gt" in tab.clouds and 'data-layer="error_ghost"' in p.layers.grid.content
+    assert tab.layout.boxes["ghost"].hi[0] < tab.layout.boxes["gt"].lo[0]
     assert "RMSE" in p.metrics.content and "Depth alignment: none" in p.metrics.content
     p.input.align.value = "scale"  # re-scores from the cache: no model runs again
     aligned = tab.state.result
@@ -124,27 +130,41 @@ def test_debug_switches_and_view_controls(tab):
     p.view.point_size.value = 6.0
     assert tab.state.view.mask_only and tab.state.view.point_size == pytest.approx(0.006)
     assert len(tab.client.notifications) == before  # a view change runs no model
-    tab.panels.view.spacing.value = 1.5
+    tab.panels.view.gap.value = 1.5
     tab.on_view(type("E", (), {"client": tab.client})())
-    assert not tab._auto_spacing and tab.frames["ghost"].position[0] - tab.frames["raw"].position[0] == pytest.approx(
-        1.5
-    )
+    boxes = tab.layout.boxes
+    assert tab.state.view.gap == 1.5 and boxes["ghost"].lo[0] - boxes["raw"].hi[0] == pytest.approx(1.5)
+    tab.focus_glass()  # the random mask has glass somewhere; the camera looks at it
+    assert np.allclose(tab.client.camera.look_at, _centre(tab.layout.glass_points()))
+    tab.reset_camera()
+    assert np.allclose(tab.client.camera.look_at, _centre(tab.layout.view_points(frustums=True)))
+
+
+def _centre(points: np.ndarray) -> np.ndarray:
+    return (points.min(axis=0) + points.max(axis=0)) / 2
 
 
 def test_exports_are_downloads(tab):
     p = tab.panels
     _upload(tab, p.input.photo, "../../etc/glass.png", _png(), tab._guarded(tab.on_photo))
-    tab._guarded(tab.on_export_figure)(None)
+    tab._guarded(lambda e: tab.on_export_figure("png", e))(None)
+    tab._guarded(lambda e: tab.on_export_figure("pdf", e))(None)
     tab._guarded(lambda e: tab.on_export_cloud("raw", e))(None)
     p.export.cloud_format.value = "glb"
     tab._guarded(lambda e: tab.on_export_cloud("ghost", e))(None)
     tab._guarded(tab.on_export_layers)(None)
     names = [name for name, _ in tab.client.downloads]
-    assert names == ["ghost-glass-figure.png", "ghost-glass-raw.ply", "ghost-glass-ghost.glb", "ghost-glass-layers.npz"]
+    assert names == [
+        "ghost-glass-figure.png", "ghost-glass-figure.pdf", "ghost-glass-raw.ply", "ghost-glass-ghost.glb",
+        "ghost-glass-layers.npz",
+    ]  # fmt: skip
+    figures = dict(tab.client.downloads)
+    assert figures["ghost-glass-figure.png"][:8] == b"\x89PNG\r\n\x1a\n"
+    assert figures["ghost-glass-figure.pdf"][:5] == b"%PDF-"
     # the recording is streamed over the real websocket: tests/adversarial/test_recordings.py
-    tab._guarded(lambda e: tab.on_export_cloud("gt", e), "Export failed")(None)
+    tab._guarded(lambda e: tab.on_export_cloud("gt", e), "Cloud export failed")(None)
     assert "no ground-truth depth" in tab.client.notifications[-1].body
-    assert tab.client.notifications[-1].title == "Export failed"  # not "Upload rejected"
+    assert tab.client.notifications[-1].title == "Cloud export failed"  # not "Upload rejected"
 
 
 def test_tabs_keep_their_own_results_and_closing_frees_them(app):

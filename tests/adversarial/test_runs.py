@@ -100,6 +100,6 @@ def test_the_browser_gets_the_display_budget_and_exports_every_pixel(served):
             assert int(header.split("element vertex ")[1].split()[0]) > 200_000
             start = len(tab.messages)
             tab.click("Cloud: ground truth")  # this upload has none: the title says what failed
-            assert "no ground-truth depth" in tab.notification("Export failed", timeout=30, start=start)["body"]
+            assert "no ground-truth depth" in tab.notification("Cloud export failed", timeout=30, start=start)["body"]
         finally:
             tab.close()
