@@ -10,8 +10,9 @@
    the seconds from opening a tab to its first clouds on the canvas, for one tab and for ``--tabs`` tabs
    opened at once (the last of them), and from a 1280x720 upload to its clouds on the canvas
    (``CANVAS_SIGNATURE_JS`` changes), all measured in the page by headless Chromium (SwiftShader).
-4. ``--screenshots DIR`` saves docs/app-*.png screenshots of a tab (3D view, layers, metrics, debug) and
-   the figure its Export tab downloads (app-figure.png).
+4. ``--screenshots DIR`` saves docs/app-*.png screenshots of a tab (the fitted 3D view, "Focus on glass",
+   the layers grid and one layer enlarged, metrics, debug) and the figure its Export tab downloads
+   (app-figure.png, scaled to 1,800 px across).
 
     python benchmarks/app_latency.py [--repeats 5] [--tabs 5] [--json PATH] [--screenshots docs]
 
@@ -226,20 +227,36 @@ def _browser_cost(flags: list[str], tmp: Path, photo: Path, tabs: int) -> dict[s
 
 
 def _screenshots(page, folder: Path) -> None:
-    """The first tab as it opens (the start-up ClearGrasp frame with ground truth): 3D, layers, metrics."""
+    """The first tab as it opens (the start-up ClearGrasp frame with ground truth): the fitted 3D view, the
+    glass close-up, the layers grid and one layer enlarged, metrics, debug, and the exported figure."""
     folder.mkdir(parents=True, exist_ok=True)
     close_webgl_warning(page)
     page.wait_for_function(f"() => ({CANVAS_DRAWN_JS})() > 0.05", polling=500)
-    time.sleep(3)  # let the browser decode the frustum textures
+    time.sleep(3)  # let the browser draw every cloud at full density
     page.screenshot(path=str(folder / "app-3d.png"))
+    page.get_by_role("tab", name="3D").click()
+    page.get_by_role("button", name="Focus on glass").click()
+    time.sleep(3)
+    page.screenshot(path=str(folder / "app-glass.png"))
+    page.get_by_role("button", name="Reset view").click()
     for tab, name in (("Layers", "app-layers.png"), ("Metrics", "app-metrics.png"), ("Debug", "app-debug.png")):
         page.get_by_role("tab", name=tab).click()
         time.sleep(1.5)
         page.screenshot(path=str(folder / name))
+        if tab == "Layers":
+            page.locator('.ghost-layers figure[data-layer="composite"] img').click()
+            time.sleep(1)
+            page.screenshot(path=str(folder / "app-layer-enlarged.png"))
+            page.locator('.ghost-layers figure[data-layer="composite"] img').click()  # and back
     page.get_by_role("tab", name="Export").click()
     with page.expect_download(timeout=120_000) as download:
         page.get_by_role("button", name="Figure (PNG)").click()
-    download.value.save_as(str(folder / "app-figure.png"))
+    figure = cv2.imread(download.value.path())
+    width = 1800  # the docs copy; the download itself is 200 DPI (3,200 px across)
+    cv2.imwrite(
+        str(folder / "app-figure.png"),
+        cv2.resize(figure, (width, round(figure.shape[0] * width / figure.shape[1])), interpolation=cv2.INTER_AREA),
+    )
     page.get_by_role("tab", name="Input").click()
 
 

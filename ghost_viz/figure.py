@@ -143,7 +143,7 @@ def build_figure(result: RunResult, renders: dict[str, CloudRender], *, dpi: int
     heights = [
         WIDTH_IN / 8 * aspect + 0.35,
         WIDTH_IN / max(n_maps, 3) * aspect + 0.9,
-        (WIDTH_IN / max(len(renders), 3)) * 0.75 + 0.4 if renders else 0.01,
+        WIDTH_IN / max(len(renders), 3) * 0.75 * 0.92 + 0.3 if renders else 0.01,
         0.35 + 0.25 * (len(FIGURE_METRICS) + 1) if result.metrics else 0.5,
     ]
     figure = Figure(figsize=(WIDTH_IN, sum(heights)), dpi=dpi, layout="constrained")

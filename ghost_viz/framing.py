@@ -54,6 +54,14 @@ def box_of(points: np.ndarray, quantiles: tuple[float, float] = BOX_QUANTILES) -
     return Box(np.asarray(lo, float), np.asarray(hi, float))
 
 
+def bulk_sample(points: np.ndarray, box: Box, count: int = 2000) -> np.ndarray:
+    """At most ``count`` of ``points`` (N, 3) inside ``box``, evenly spread: what a fitted camera must show."""
+    inside = points[np.all((points >= box.lo) & (points <= box.hi), axis=1)]
+    if len(inside) <= count:
+        return inside
+    return inside[np.linspace(0, len(inside) - 1, count).round().astype(np.int64)]
+
+
 def union(boxes: list[Box]) -> Box:
     return Box(np.min([b.lo for b in boxes], axis=0), np.max([b.hi for b in boxes], axis=0))
 

@@ -26,16 +26,18 @@ TITLES = dict(zip(LAYER_KEYS, (*FIG1_CAPTIONS, "|Composite - RGB|"), strict=True
     "depth_raw": "Depth: raw photo", "depth_ghost": "Depth: GHOST image",
     "depth_gt": "Depth: ground truth", "error_raw": "|error|: raw", "error_ghost": "|error|: GHOST",
 }  # fmt: skip
-# The Layers grid: two columns of thumbnails; a click (focus) shows one over the page, a click elsewhere
-# puts it back. Plain CSS, so that enlarging costs no round trip to the server.
+# The Layers grid: two columns of thumbnails; a click shows one over the page, a second click puts it
+# back. Each picture sits in a label with a hidden checkbox that the click toggles: plain HTML and CSS,
+# so enlarging costs no round trip to the server.
 LAYERS_GRID_CSS = """<style>
 .ghost-layers { display: grid; grid-template-columns: repeat(2, minmax(0, 1fr)); gap: 6px 8px; }
 .ghost-layers figure { margin: 0; }
 .ghost-layers img { width: 100%; display: block; cursor: zoom-in; border-radius: 2px; }
-.ghost-layers img:focus {
+.ghost-layers input { display: none; }
+.ghost-layers input:checked + img {
   position: fixed; z-index: 10000; left: 50%; top: 50%; transform: translate(-50%, -50%);
-  width: auto; height: auto; max-width: 92vw; max-height: 88vh; cursor: zoom-out; outline: none;
-  box-shadow: 0 0 0 100vmax rgba(0, 0, 0, 0.6);
+  width: 92vw; height: 88vh; object-fit: contain; cursor: zoom-out;
+  background: rgba(0, 0, 0, 0.6); box-shadow: 0 0 0 100vmax rgba(0, 0, 0, 0.6);
 }
 .ghost-layers figcaption { font-size: 0.75em; text-align: center; line-height: 1.3; margin-top: 1px; }
 </style>"""
@@ -310,9 +312,10 @@ def _data_uri(image: np.ndarray) -> str:
 
 
 def layers_html(pictures: dict[str, np.ndarray]) -> str:
-    """The Layers grid: a captioned thumbnail per picture, in the paper's order; click one to enlarge it."""
+    """The Layers grid: a captioned thumbnail per picture, in the paper's order; a click enlarges one."""
     tiles = [
-        f'<figure data-layer="{key}"><img tabindex="0" alt="{html.escape(TITLES[key])}" src="{_data_uri(image)}">'
+        f'<figure data-layer="{key}"><label><input type="checkbox">'
+        f'<img alt="{html.escape(TITLES[key])}" src="{_data_uri(image)}"></label>'
         f"<figcaption>{html.escape(TITLES[key])}</figcaption></figure>"
         for key in LAYER_KEYS + DEPTH_KEYS
         if (image := pictures.get(key)) is not None

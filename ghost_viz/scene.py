@@ -21,7 +21,7 @@ import numpy as np
 
 from ghost import geometry
 from ghost.visualize import colormap, to_uint8
-from ghost_viz.framing import Box, auto_gap, box_of, side_by_side
+from ghost_viz.framing import Box, auto_gap, box_of, bulk_sample, side_by_side
 from ghost_viz.state import CLOUD_TITLES, CLOUDS, RunResult, ViewSettings
 
 MAX_CLOUD_POINTS = 320_000  # a 640x480 photo keeps every pixel; 1280x720 keeps every second one
@@ -152,8 +152,9 @@ class SceneLayout:
 
     nodes: dict[str, CloudNodes]
     drawn: dict[str, int]  # name -> points sent to the browser
-    boxes: dict[str, Box]  # visible clouds: the box of the points drawn
-    glass: dict[str, Box]  # visible clouds: the box of the points inside the object mask
+    boxes: dict[str, Box]  # visible clouds: the box of the bulk of the points drawn
+    samples: dict[str, np.ndarray]  # visible clouds: (<= 2000, 3) of the points drawn, inside their box
+    glass: dict[str, np.ndarray]  # visible clouds with glass: (<= 2000, 3) of their points inside the mask
     labels: dict[str, np.ndarray]  # visible clouds: where the title sits
     gap: float  # metres between neighbouring clouds
 
@@ -163,14 +164,14 @@ class SceneLayout:
 
     def view_points(self, *, frustums: bool) -> np.ndarray:
         """Points a camera must show to frame every visible cloud with its title (and its frustum)."""
-        parts = [b.corners() for b in self.boxes.values()] + [p[None] for p in self.labels.values()]
+        parts = list(self.samples.values()) + [p[None] for p in self.labels.values()]
         if frustums:
             parts += [np.array([[float(self.frames[n].position[0]), 0.0, 0.0]]) for n in self.boxes]
         return np.concatenate(parts) if parts else np.zeros((1, 3))
 
     def glass_points(self) -> np.ndarray | None:
-        """The corners of every visible cloud's glass region, or None when no cloud has any."""
-        return np.concatenate([b.corners() for b in self.glass.values()]) if self.glass else None
+        """Points of every visible cloud's glass region, or None when no cloud has any."""
+        return np.concatenate(list(self.glass.values())) if self.glass else None
 
 
 def _local_box(points: np.ndarray) -> Box:
@@ -191,7 +192,7 @@ def draw_clouds(scene, clouds: dict[str, Cloud], view: ViewSettings) -> SceneLay
     visible = {name: box for name, box in local.items() if view.show.get(name, True)}
     gap = auto_gap(visible) if view.gap is None else view.gap
     offsets = side_by_side(visible, gap)
-    nodes, drawn, boxes, glass, labels = {}, {}, {}, {}, {}
+    nodes, drawn, boxes, samples, glass, labels = {}, {}, {}, {}, {}, {}
     for name in CLOUDS:
         if name not in clouds:
             scene.remove_by_name(f"/clouds/{name}")  # a ground-truth cloud from the previous frame
@@ -225,9 +226,12 @@ def draw_clouds(scene, clouds: dict[str, Cloud], view: ViewSettings) -> SceneLay
         title = scene.add_label(f"/clouds/{name}/label", CLOUD_TITLES[name], position=tuple(label))
         nodes[name] = CloudNodes(frame, cloud_handle, frustum, title)
         if name in visible:
+            shift = np.array([dx, 0.0, 0.0])
             boxes[name] = box.shifted(dx)
-            labels[name] = label + np.array([dx, 0.0, 0.0])
-            in_mask = box_of(cloud.points[cloud.mask]) if cloud.mask.any() else None
-            if in_mask is not None:
-                glass[name] = in_mask.shifted(dx)
-    return SceneLayout(nodes, drawn, boxes, glass, labels, gap)
+            samples[name] = bulk_sample(points, box) + shift
+            labels[name] = label + shift
+            in_mask = cloud.points[cloud.mask]
+            glass_box = box_of(in_mask)
+            if glass_box is not None:
+                glass[name] = bulk_sample(in_mask, glass_box) + shift
+    return SceneLayout(nodes, drawn, boxes, samples, glass, labels, gap)

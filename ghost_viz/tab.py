@@ -603,8 +603,8 @@ class Tab:
                         nodes.frame.visible = other == name
                     glass = layout.glass.get(name)
                     renders[name] = CloudRender(
-                        view=self._render(layout.boxes[name].corners(), RENDER_SIZE),
-                        glass=None if glass is None else self._render(glass.corners(), GLASS_RENDER_SIZE),
+                        view=self._render(layout.samples[name], RENDER_SIZE),
+                        glass=None if glass is None else self._render(glass, GLASS_RENDER_SIZE),
                     )
             finally:
                 for n, (frame, frustum, label) in saved.items():

@@ -71,6 +71,47 @@ def _rows(printed: str, entity: str) -> int:
     return sum(int(n) for n in re.findall(rf"with (\d+) rows? .* - {re.escape(entity)} - ", printed))
 
 
+def _scene_boxes(tab) -> list[tuple[float, float]]:
+    """The x extent (bulk: 0.5-99.5 %) of each visible cloud as the scene holds it, left to right."""
+    extents = []
+    for nodes in tab.layout.nodes.values():
+        if nodes.frame.visible:
+            x = np.asarray(nodes.points.points)[:, 0] + nodes.frame.position[0]
+            extents.append(tuple(np.quantile(x, [0.005, 0.995])))
+    return sorted(extents)
+
+
+def _assert_in_view(tab) -> None:
+    """Every visible cloud (all but 1 % of its points) and its title lie inside the image of the camera the
+    browser reports."""
+    from viser import transforms as tf
+
+    from ghost_viz.framing import CameraPose, project_ndc
+
+    camera = tab.client.camera
+    pose = CameraPose(np.asarray(camera.position), np.asarray(camera.look_at), tf.SO3(camera.wxyz).as_matrix())
+    for name, nodes in tab.layout.nodes.items():
+        if not nodes.frame.visible:
+            continue
+        offset = np.asarray(nodes.frame.position)
+        points = np.asarray(nodes.points.points) + offset
+        label = np.asarray(nodes.label.position) + offset  # the title too: never clipped by the panel
+        ndc = project_ndc(np.vstack([points, label]), pose, fov_y=camera.fov, aspect=camera.aspect)
+        inside = (ndc[:, 2] > 0) & (np.abs(ndc[:, :2]).max(axis=1) <= 1.0)
+        assert inside[-1] and inside.mean() >= 0.99, (name, inside.mean())
+    forward = pose.rotation[:, 2]
+    assert np.degrees(np.arccos(forward[2])) > 20 and forward[1] > 0  # oblique, from above
+
+
+def _filled(render: np.ndarray) -> float:
+    """The fraction of a render's area that the bounding box of everything drawn (not background) covers."""
+    drawn = np.abs(render.astype(int) - 255).max(axis=2) > 30
+    if not drawn.any():
+        return 0.0
+    rows, cols = np.flatnonzero(drawn.any(axis=1)), np.flatnonzero(drawn.any(axis=0))
+    return (rows[-1] - rows[0] + 1) * (cols[-1] - cols[0] + 1) / drawn.size
+
+
 def test_upload_a_cleargrasp_frame_in_a_real_browser(app, page, cleargrasp_real_dir, tmp_path):
     page.goto(f"http://127.0.0.1:{app.port}/")
     upload = page.get_by_role("button", name="Upload photo")
@@ -88,15 +129,31 @@ def test_upload_a_cleargrasp_frame_in_a_real_browser(app, page, cleargrasp_real_
         ), "the upload's run never finished"
     result = tab.state.result
     assert result.layers.input_size == (720, 1280) and tab.state.source == "upload"
-    assert {"raw", "ghost"} <= set(tab.frames) and len(tab.clouds["raw"].points) > 50_000
+    assert {"raw", "ghost"} <= set(tab.layout.frames) and len(tab.clouds["raw"].points) > 50_000
     assert len(tab.clouds["ghost"].points) > 50_000
 
-    # The GHOST layers reached the page as images, and the clouds the canvas.
+    # The clouds stand apart, and the browser's camera looks at all of them obliquely.
+    boxes = _scene_boxes(tab)
+    for left, right in zip(boxes, boxes[1:]):
+        assert left[1] < right[0], f"clouds overlap along x: {boxes}"
+    _wait(lambda: tab._aimed is not None and tab._aimed.untouched(tab.client.camera), "the fitted view")
+    _assert_in_view(tab)
+
+    # Upload and run notifications are gone once the run has ended.
+    _wait(lambda: not page.get_by_text(re.compile("^(Uploading|Reading|Running|Queued)")).count(), "toasts to clear")
+
+    # The GHOST layers reached the page as a grid of pictures; a click enlarges one.
     page.get_by_role("tab", name="Layers").click()
     page.wait_for_function(
-        "() => [...document.images].filter(i => i.src.startsWith('blob:') && i.naturalWidth > 0).length >= 10",
+        "() => [...document.querySelectorAll('.ghost-layers img')].filter(i => i.naturalWidth > 0).length >= 11",
         polling=500,
     )
+    thumbnail = page.locator('.ghost-layers figure[data-layer="composite"] img')
+    small = thumbnail.bounding_box()["width"]
+    thumbnail.click()
+    _wait(lambda: thumbnail.bounding_box()["width"] > 2.5 * small, "the picture to enlarge")
+    thumbnail.click()  # a second click puts it back
+    _wait(lambda: thumbnail.bounding_box()["width"] == small, "the picture to go back")
     page.get_by_role("tab", name="Input").click()
     page.wait_for_function(f"() => ({CANVAS_DRAWN_JS})() > 0.05", polling=500)
     shot = Path(os.environ.get("GHOST_VIZ_ARTIFACTS", tmp_path)) / "e2e-app.png"  # CI may keep it as an artifact
@@ -115,13 +172,17 @@ def test_upload_a_cleargrasp_frame_in_a_real_browser(app, page, cleargrasp_real_
     for entity in ("/world/raw/points", "/world/ghost/points", "/layers/composite", "/world/ghost/camera/depth"):
         assert _rows(printed.stdout, entity) >= 2, entity
 
-    # The figure export renders the clouds in this browser and arrives as a download.
+    # The figure's 3D thumbnails fill their cells; the figure arrives as a PNG and as a PDF.
+    for name, render in tab.render_clouds().items():
+        assert _filled(render.view) >= 0.5, name
+        assert render.glass is not None and _filled(render.glass) >= 0.5, name
     page.get_by_role("tab", name="Export").click()
-    with page.expect_download(timeout=TIMEOUT * 1000) as download:
-        page.get_by_role("button", name="Figure (PNG)").click()
-    figure = tmp_path / download.value.suggested_filename
-    download.value.save_as(str(figure))
-    assert figure.name == f"ghost-{Path(PHOTO).stem}-figure.png" and figure.read_bytes()[:4] == b"\x89PNG"
+    for fmt, magic in (("png", b"\x89PNG"), ("pdf", b"%PDF")):
+        with page.expect_download(timeout=TIMEOUT * 1000) as download:
+            page.get_by_role("button", name=f"Figure ({fmt.upper()})").click()
+        figure = tmp_path / download.value.suggested_filename
+        download.value.save_as(str(figure))
+        assert figure.name == f"ghost-{Path(PHOTO).stem}-figure.{fmt}" and figure.read_bytes()[:4] == magic
     page.get_by_role("tab", name="Input").click()
 
     # A broken upload becomes a notification, and the tab keeps working.

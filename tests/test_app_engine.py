@@ -201,7 +201,8 @@ def test_clouds_are_capped_styled_and_drawn(truth_result):
         for left, right in zip(boxes, boxes[1:]):  # a row, half a metre apart, whatever each cloud's width
             assert right.lo[0] - left.hi[0] == pytest.approx(0.5)
         assert (boxes[0].lo[0] + boxes[-1].hi[0]) / 2 == pytest.approx(0.0, abs=1e-9)
-        assert set(layout.glass) == {"raw", "ghost", "gt"} and layout.glass["raw"].size[0] < boxes[0].size[0]
+        assert set(layout.glass) == {"raw", "ghost", "gt"} and np.ptp(layout.glass["raw"][:, 0]) < boxes[0].size[0]
+        assert all(len(layout.samples[n]) <= 2000 for n in layout.boxes)
         for name, label in layout.labels.items():  # each title above its own cloud
             box = layout.boxes[name]
             assert box.lo[0] < label[0] < box.hi[0] and label[1] < box.lo[1]
