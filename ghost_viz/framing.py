@@ -114,25 +114,37 @@ def look_rotation(forward: np.ndarray) -> np.ndarray:
     return np.stack([np.cross(down, forward), down, forward], axis=1)
 
 
+def _distance(q: np.ndarray, rotation: np.ndarray, tan_x: float, tan_y: float) -> float:
+    """How far back along the view a camera aimed at the origin must stand to see every point q (N, 3)."""
+    right, down, forward = rotation.T
+    # A point is seen at depth q.forward + t; it fits when |q.right| <= tan_x * depth, and so for y.
+    needed = np.maximum(np.abs(q @ right) / tan_x, np.abs(q @ down) / tan_y) - q @ forward
+    size = float(np.ptp(q, axis=0).max()) or 1.0
+    return max(float(needed.max()), float(-(q @ forward).min()) + 0.05 * size, 1e-3)  # and all in front
+
+
 def fit_camera(
     points: np.ndarray, *, direction: np.ndarray, fov_y: float, aspect: float, margin: float = 0.9
 ) -> CameraPose:
     """The camera looking along ``direction`` at ``points`` (N, 3) from as near as shows them all.
 
     Every point lands inside ``margin`` of the image's half-width and half-height, for a vertical field of
-    view ``fov_y`` (radians) and ``aspect`` = width / height.
+    view ``fov_y`` (radians) and ``aspect`` = width / height. Perspective makes the near side of an oblique
+    view look larger, so the aim moves across the view until the points' image is centred.
     """
     rotation = look_rotation(np.asarray(direction, float))
     right, down, forward = rotation.T
-    centre = (points.min(axis=0) + points.max(axis=0)) / 2
-    q = points - centre
     tan_y = math.tan(fov_y / 2) * margin
     tan_x = tan_y * aspect
-    # A point at q is seen at depth q.forward + t; it fits when |q.right| <= tan_x * depth (and so for y).
-    needed = np.maximum(np.abs(q @ right) / tan_x, np.abs(q @ down) / tan_y) - q @ forward
-    near = q @ forward  # and the camera stays in front of every point
-    size = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0))) or 1.0
-    t = max(float(needed.max()), float(-near.min()) + 0.05 * size, 1e-3)
+    centre = (points.min(axis=0) + points.max(axis=0)) / 2
+    for _ in range(3):
+        q = points - centre
+        t = _distance(q, rotation, tan_x, tan_y)
+        depth = q @ forward + t
+        x, y = (q @ right) / (depth * tan_x), (q @ down) / (depth * tan_y)
+        # An offset u of the image's middle, in units of the half-size, is u * tan * t across the view.
+        centre = centre + right * (x.max() + x.min()) / 2 * tan_x * t + down * (y.max() + y.min()) / 2 * tan_y * t
+    t = _distance(points - centre, rotation, tan_x, tan_y)
     return CameraPose(position=centre - t * forward, look_at=centre, rotation=rotation)
 
 

@@ -11,6 +11,7 @@ import pytest
 from PIL import Image
 
 from ghost_viz.app import GhostVizApp, build_parser, demo_sample, main
+from ghost_viz.framing import CameraPose, look_rotation, project_ndc
 from ghost_viz.tab import Tab
 from ghost_viz.testing import FakeClient, random_engine, set_upload
 
@@ -134,14 +135,18 @@ def test_debug_switches_and_view_controls(tab):
     tab.on_view(type("E", (), {"client": tab.client})())
     boxes = tab.layout.boxes
     assert tab.state.view.gap == 1.5 and boxes["ghost"].lo[0] - boxes["raw"].hi[0] == pytest.approx(1.5)
-    tab.focus_glass()  # the random mask has glass somewhere; the camera looks at it
-    assert np.allclose(tab.client.camera.look_at, _centre(tab.layout.glass_points()))
+    tab.focus_glass()  # the random mask has glass somewhere; the camera frames it
+    _assert_in_view(tab.client.camera, tab.layout.glass_points())
     tab.reset_camera()
-    assert np.allclose(tab.client.camera.look_at, _centre(tab.layout.view_points(frustums=True)))
+    _assert_in_view(tab.client.camera, tab.layout.view_points(frustums=True))
 
 
-def _centre(points: np.ndarray) -> np.ndarray:
-    return (points.min(axis=0) + points.max(axis=0)) / 2
+def _assert_in_view(camera, points: np.ndarray) -> None:
+    """Every one of ``points`` lands inside the image of ``camera`` (the stand-in's lens), within the margin."""
+    forward = np.subtract(camera.look_at, camera.position)
+    pose = CameraPose(np.asarray(camera.position), np.asarray(camera.look_at), look_rotation(forward))
+    ndc = project_ndc(points, pose, fov_y=camera.fov, aspect=camera.aspect)
+    assert np.all(ndc[:, 2] > 0) and np.abs(ndc[:, :2]).max() <= 0.91
 
 
 def test_exports_are_downloads(tab):

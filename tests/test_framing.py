@@ -54,6 +54,8 @@ def test_a_fitted_camera_shows_every_point_and_wastes_little(aspect):
     ndc = project_ndc(points, pose, fov_y=fov, aspect=aspect)
     assert np.all(ndc[:, 2] > 0)  # every point in front of the camera
     assert np.abs(ndc[:, :2]).max() == pytest.approx(0.9, abs=1e-6)  # inside the margin, and touching it
+    for axis in (0, 1):  # and centred: perspective does not push the image to one side
+        assert abs(ndc[:, axis].max() + ndc[:, axis].min()) < 0.05
     forward = pose.look_at - pose.position
     tilt = math.degrees(math.acos(forward[2] / np.linalg.norm(forward)))
     assert tilt > 20  # oblique: the clouds read as surfaces, not as flat photos
