@@ -173,17 +173,42 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
         help="blur every input photo by a Gaussian of this sigma first (robustness to a render's noise)",
     )
     parser.add_argument("--limit", type=int, help="score only the first N frames")
+    parser.add_argument("--shard", default="0/1", metavar="I/N",
+                        help="score every N-th frame from the I-th (`ghost eval merge` joins the N)")  # fmt: skip
+    parser.add_argument("--resume", action="store_true",
+                        help="keep the frames --out already has (a killed run) and score the rest")  # fmt: skip
     parser.add_argument("--out", type=Path, required=True, help="output folder for summary.* and frames.csv")
+
+
+def add_eval_merge_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of ``ghost eval merge``."""
+    parser.add_argument("shards", nargs="+", type=Path, help="the output folders of `ghost eval --shard I/N`")
+    parser.add_argument("--out", type=Path, required=True, help="output folder for the merged files")
+
+
+def run_eval_merge_command(args: argparse.Namespace) -> int:
+    """Run ``ghost eval merge``; print the merged table; 0 on success, 2 when the shards do not fit."""
+    from ghost.evaluate import merge
+
+    try:
+        merge(args.shards, args.out)
+    except (FileNotFoundError, ValueError) as error:
+        print(f"ghost eval merge: {error}", file=sys.stderr)
+        return 2
+    print((Path(args.out) / "summary.md").read_text())
+    return 0
 
 
 def run_eval_command(args: argparse.Namespace) -> int:
     """Run ``ghost eval`` from parsed arguments; print the table; 0 on success, 2 on a setup error."""
     from ghost.checkpoint import default_weights_dir
     from ghost.downstream import get_depth_model
+    from ghost.eval_files import parse_shard
     from ghost.evaluate import evaluate
     from ghost.pipeline import GhostPipeline
 
     try:
+        shard = parse_shard(getattr(args, "shard", "0/1"))
         depth_model = get_depth_model(args.depth, **depth_model_options(args))
         pipeline = GhostPipeline.from_pretrained(args.weights if args.weights is not None else default_weights_dir())
         # getattr: callers that build the Namespace by hand may leave out the newer flags.
@@ -191,7 +216,7 @@ def run_eval_command(args: argparse.Namespace) -> int:
             args.data, depth_model, pipeline, args.out,
             ablate=args.ablate, limit=args.limit, align=getattr(args, "align", "scale_shift"),
             gt_normals=getattr(args, "gt_normals", "stored"), gt_mask=getattr(args, "gt_mask", False),
-            input_blur=getattr(args, "blur", 0.0),
+            input_blur=getattr(args, "blur", 0.0), shard=shard, resume=getattr(args, "resume", False),
         )  # fmt: skip
     except (FileNotFoundError, ValueError) as error:
         print(f"ghost eval: {error}", file=sys.stderr)
@@ -334,7 +359,9 @@ def build_parser() -> argparse.ArgumentParser:
     convert.add_argument("--source", type=Path, help="a .pth to read instead of the installed package's")
     convert.set_defaults(handler=cmd_convert)
 
-    evaluate = commands.add_parser("eval", help="score raw vs GHOST depth against ground truth")
+    evaluate = commands.add_parser(
+        "eval", help="score raw vs GHOST depth against ground truth (`ghost eval merge OUT... --out M`: join shards)"
+    )
     add_eval_arguments(evaluate)
     evaluate.set_defaults(handler=run_eval_command)
 
@@ -358,8 +385,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def build_merge_parser() -> argparse.ArgumentParser:
+    """``ghost eval merge`` has a parser of its own: ``ghost eval``'s required flags do not apply to it."""
+    parser = argparse.ArgumentParser(prog="ghost eval merge", description="combine `ghost eval --shard I/N` outputs")
+    add_eval_merge_arguments(parser)
+    parser.set_defaults(handler=run_eval_merge_command)
+    return parser
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:2] == ["eval", "merge"]:
+        args = build_merge_parser().parse_args(argv[2:])
+    else:
+        args = build_parser().parse_args(argv)
     return args.handler(args)
 
 

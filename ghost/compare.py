@@ -53,12 +53,12 @@ def read_scores(folder: Path) -> dict[tuple[str, str], dict[str, float]]:
     with frames_csv.open(newline="") as handle:
         for line in csv.DictReader(handle):
             if line.get("row"):
-                add(line["row"], line, ("frame", "row", "scale", "shift", "error"))
+                add(line["row"], line, ("index", "frame", "row", "scale", "shift", "error"))
     stages_csv = folder / "stages.csv"
     if stages_csv.is_file():
         with stages_csv.open(newline="") as handle:
             for line in csv.DictReader(handle):
-                add("stages", line, ("frame",))
+                add("stages", line, ("index", "frame"))
     return scores
 
 

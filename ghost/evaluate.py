@@ -13,20 +13,24 @@ The summary is the mean over frames of the per-frame metrics (each frame weighs 
 whose region is empty is left out of that mean). A frame that fails in any row is reported and left
 out of every row, so that the rows compare the same frames.
 
-Files written to ``out``: summary.json (row -> metrics; NaN as null), summary.md (Table 2's layout),
-summary.csv, frames.csv (one line per frame and row, with the alignment's scale and shift, and one
-line with the error for a failed frame), stages.json (per-stage scores of the pipeline against
-the ground truth: TransDINO mIoU, DAF-Net normals, TransDecomp reconstruction L1) and stages.csv
-(the same per frame). ``ghost compare`` pairs two such folders frame by frame (ghost.compare).
+Files written to ``out``: frames.csv (one line per frame and row, with the frame's index in the dataset
+and the alignment's scale and shift, and one line with the error for a failed frame) and stages.csv
+(per-stage scores of the pipeline against the ground truth: TransDINO mIoU, DAF-Net normals,
+TransDecomp reconstruction L1), both written as each frame is scored; run.json (what the run scores);
+then summary.json (row -> metrics; NaN as null), summary.md (Table 2's layout), summary.csv and
+stages.json, computed from the two CSV files. ``shard=(i, n)`` scores every n-th frame from the i-th,
+``merge`` combines the n folders into the files one run writes, and ``resume`` continues a killed run
+(``ghost.eval_files``). ``ghost compare`` pairs two such folders frame by frame (ghost.compare).
 """
 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import sys
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +40,20 @@ from ghost import geometry, metrics
 from ghost.data import Sample, open_dataset
 from ghost.data.io import strict_json
 from ghost.downstream.base import DepthModel, DepthPrediction
+from ghost.eval_files import (
+    FRAMES_FILE,
+    METRIC_COLUMNS,
+    RUN_FILE,
+    STAGES_FILE,
+    FrameLog,
+    RunInfo,
+    done_frames,
+    read_lines,
+    read_run_info,
+    rewrite_sorted,
+    summarise,
+    write_run_info,
+)
 
 # Table 5: which stages each ablation row leaves out.
 ABLATIONS: dict[str, tuple[str, ...]] = {
@@ -61,8 +79,6 @@ ALIGNMENTS: dict[str, tuple[str, bool] | None] = {
     "scale_median": ("scale", True),
     "none": None,
 }
-NORMAL_COLUMNS = tuple(f"normal_{k}" for k in metrics.NORMAL_KEYS)
-METRIC_COLUMNS = metrics.DEPTH_KEYS + NORMAL_COLUMNS
 TABLE_HEADER = ("RMSE ↓", "REL ↓", "MAE ↓", "δ1.01 ↑", "δ1.03 ↑", "δ1.05 ↑", "δ1.10 ↑", "δ1.25 ↑",
                 "Mean ↓", "Median ↓", "RMSE ↓", "11.25° ↑", "22.5° ↑", "30° ↑")  # fmt: skip
 
@@ -82,6 +98,8 @@ def evaluate(
     gt_normals: str = "stored",
     gt_mask: bool = False,
     input_blur: float = 0.0,
+    shard: tuple[int, int] = (0, 1),
+    resume: bool = False,
     progress: bool = True,
 ) -> dict[str, dict[str, float]]:
     """Score ``depth_model`` on each frame's raw and GHOST images; write the files; return the summary.
@@ -102,6 +120,8 @@ def evaluate(
         input_blur: blur every photo by a Gaussian of this many pixels before anything sees it (raw
             and GHOST rows alike; the opaque row is left sharp): how much of the result rests on the
             fine grain of the frames, such as a render's Monte Carlo noise, that a real photo lacks.
+        shard: (i, n) scores every n-th frame from the i-th; ``merge`` combines the n outputs.
+        resume: keep the frames ``out`` already has (a run that was killed) and score the rest.
         progress: show a progress bar on stderr.
     """
     if align not in ALIGNMENTS:
@@ -114,14 +134,75 @@ def evaluate(
     out.mkdir(parents=True, exist_ok=True)
     frame_options = dict(ablate=ablate, align=align, normal_baseline=normal_baseline, gt_normals=gt_normals,
                          gt_mask=gt_mask, input_blur=input_blur)  # fmt: skip
-    scores = score_frames(frames, depth_model, pipeline, progress=progress, **frame_options)
-    summary = {row: mean_metrics(scores.rows[row]) for row in ROW_ORDER if row in scores.rows}
-    notes = summary_notes(len(frames), scores.failures, pipeline, align=align, gt_normals=gt_normals,
-                          gt_mask=gt_mask, input_blur=input_blur)  # fmt: skip
-    model_name = getattr(depth_model, "name", type(depth_model).__name__)
-    write_summary(out, summary, model_name, notes)
-    write_frames(out, scores)
+    info = RunInfo(
+        frames=len(frames), shard=(int(shard[0]), int(shard[1])),
+        model=getattr(depth_model, "name", type(depth_model).__name__), options=frame_options,
+        pipeline=pipeline is not None, untrained=pipeline is not None and not getattr(pipeline, "trained", True),
+    )  # fmt: skip
+    done = _start(out, info, resume=resume)
+    todo = [index for index in info.indices() if index not in done]
+    with FrameLog(out) as log:
+        score_frames(frames, todo, depth_model, pipeline, log, progress=progress, **frame_options)
+    return finish(out, info)
+
+
+def _start(out: Path, info: RunInfo, *, resume: bool) -> set[int]:
+    """The frames already scored in ``out`` when resuming the same run there; else clear the old files."""
+    if resume and (out / RUN_FILE).is_file():
+        previous = read_run_info(out)
+        if not previous.same_run(info) or previous.shard != info.shard:
+            raise ValueError(
+                f"{out} holds another run (run.json: {previous.frames} frames, shard {previous.shard}, "
+                f"{previous.model}, {previous.options}): drop --resume to start afresh, or choose another --out"
+            )
+        return done_frames(out)
+    for name in (FRAMES_FILE, STAGES_FILE):
+        (out / name).unlink(missing_ok=True)
+    write_run_info(out, info)
+    return set()
+
+
+def finish(out: Path, info: RunInfo) -> dict[str, dict[str, float]]:
+    """The summary files of what ``out`` holds (see ``ghost.eval_files``); returns the summary."""
+    frames, stages = read_lines(out)
+    summary, stage_summary, failures = summarise(frames, stages, ROW_ORDER)
+    write_summary(out, summary, info.model, summary_notes(info, failures))
+    if stage_summary:
+        write_json(out / "stages.json", stage_summary)
+    else:
+        (out / STAGES_FILE).unlink(missing_ok=True)
+        (out / "stages.json").unlink(missing_ok=True)
     return summary
+
+
+def merge(shards: Sequence[str | Path], out: str | Path) -> dict[str, dict[str, float]]:
+    """Combine the outputs of ``ghost eval --shard I/N`` for every I into ``out``, as one run writes it."""
+    shards, out = [Path(s) for s in shards], Path(out)
+    if not shards:
+        raise ValueError("nothing to merge: give the shards' output folders")
+    infos = [read_run_info(s) for s in shards]
+    first = infos[0]
+    for folder, info in zip(shards, infos):
+        if not info.same_run(first) or info.shard[1] != first.shard[1]:
+            raise ValueError(f"{folder} scored another run than {shards[0]} (see their run.json)")
+        missing = set(info.indices()) - done_frames(folder)
+        if missing:
+            raise ValueError(
+                f"{folder} (shard {info.shard[0]}/{info.shard[1]}) is unfinished: {len(missing)} frames to go; "
+                "finish it with --resume"
+            )
+    have = sorted(info.shard[0] for info in infos)
+    if have != list(range(first.shard[1])):
+        raise ValueError(f"merging needs shards 0..{first.shard[1] - 1} once each; got {have}")
+    frames, stages = [], []
+    for folder in shards:
+        f, s = read_lines(folder)
+        frames, stages = frames + f, stages + s
+    out.mkdir(parents=True, exist_ok=True)
+    merged = dataclasses.replace(first, shard=(0, 1))
+    write_run_info(out, merged)
+    rewrite_sorted(out, frames, stages)
+    return finish(out, merged)
 
 
 @dataclass(frozen=True)
@@ -134,25 +215,21 @@ class RowScore:
     shift: float = 0.0
 
 
-@dataclass
-class FrameScores:
-    """What ``score_frames`` gathers: per-row and per-stage metrics, and the lines of the CSV files."""
-
-    rows: dict[str, list[dict[str, float]]] = field(default_factory=dict)
-    stages: dict[str, list[dict[str, float]]] = field(default_factory=dict)
-    lines: list[dict[str, Any]] = field(default_factory=list)  # frames.csv
-    stage_lines: list[dict[str, Any]] = field(default_factory=list)  # stages.csv
-    failures: list[tuple[str, str]] = field(default_factory=list)  # (frame, reason)
-
-
 def score_frames(
-    frames: Sequence[Sample], depth_model: DepthModel, pipeline: Pipeline | None, *, progress: bool = True, **options
-) -> FrameScores:
-    """``evaluate_frame`` on every frame (``options`` are its keywords), a failed frame recorded, not raised."""
+    frames: Sequence[Sample],
+    indices: Sequence[int],
+    depth_model: DepthModel,
+    pipeline: Pipeline | None,
+    log: FrameLog,
+    *,
+    progress: bool = True,
+    **options,
+) -> None:
+    """``evaluate_frame`` on each of ``frames[indices]`` (``options`` are its keywords), each written to
+    ``log`` as soon as it is scored; a failed frame is recorded, not raised."""
     from tqdm import tqdm
 
-    scores = FrameScores()
-    bar = tqdm(range(len(frames)), desc="ghost eval", unit="frame", disable=not progress, file=sys.stderr)
+    bar = tqdm(indices, desc="ghost eval", unit="frame", disable=not progress, file=sys.stderr)
     for index in bar:
         name = f"#{index}"
         try:
@@ -160,42 +237,28 @@ def score_frames(
             name = sample.name
             scored, stage_scores = evaluate_frame(sample, depth_model, pipeline, **options)
         except Exception as error:  # one bad frame must not end a long evaluation
-            scores.failures.append((name, f"{type(error).__name__}: {error}"))
-            bar.write(f"ghost eval: skipped frame {name}: {scores.failures[-1][1]}", file=sys.stderr)
-            scores.lines.append({"frame": name, "row": "", "error": scores.failures[-1][1]})
+            reason = f"{type(error).__name__}: {error}"
+            bar.write(f"ghost eval: skipped frame {name}: {reason}", file=sys.stderr)
+            log.failure(index, name, reason)
             continue
-        for row, score in scored.items():
-            scores.rows.setdefault(row, []).append(score.metrics)
-            line = {"frame": name, "row": row, "scale": score.scale, "shift": score.shift, **score.metrics, "error": ""}
-            scores.lines.append(line)
-        for stage, values in stage_scores.items():
-            scores.stages.setdefault(stage, []).append(values)
-        if stage_scores:
-            scores.stage_lines.append({"frame": name, **stage_columns(stage_scores)})
-    return scores
+        log.frame(index, name, scored, stage_scores)
 
 
-def summary_notes(
-    n_frames: int,
-    failures: Sequence[tuple[str, str]],
-    pipeline: Pipeline | None,
-    *,
-    align: str,
-    gt_normals: str,
-    gt_mask: bool,
-    input_blur: float,
-) -> list[str]:
+def summary_notes(info: RunInfo, failures: Sequence[tuple[str, str]]) -> list[str]:
     """The lines under summary.md's table: what was scored, how, and what was skipped."""
+    options = info.options
+    total = len(info.indices())
+    part = "" if info.shard == (0, 1) else f" (shard {info.shard[0]}/{info.shard[1]} of {info.frames})"
     notes = [
-        f"{n_frames - len(failures)} of {n_frames} frames scored; alignment: {align} (non-metric models only); "
-        f"reference normals: {gt_normals}."
+        f"{total - len(failures)} of {total} frames scored{part}; alignment: {options['align']} "
+        f"(non-metric models only); reference normals: {options['gt_normals']}."
     ]
-    if gt_mask:
+    if options["gt_mask"]:
         notes.append("GHOST was given each frame's ground-truth mask (TransDINO replaced by the truth).")
-    if input_blur > 0:
-        notes.append(f"Every input photo was blurred by a Gaussian of sigma {input_blur:g} px first.")
+    if options["input_blur"] > 0:
+        notes.append(f"Every input photo was blurred by a Gaussian of sigma {options['input_blur']:g} px first.")
     notes += [f"Skipped {name}: {reason}" for name, reason in failures]
-    if pipeline is not None and not getattr(pipeline, "trained", True):
+    if info.untrained:
         notes.append("The GHOST weights are untrained (random): the GHOST rows are meaningless.")
     return notes
 
@@ -295,22 +358,6 @@ def stage_metrics(layers: Any, sample: Sample) -> dict[str, dict[str, float]]:
     return out
 
 
-def stage_columns(stage_scores: dict[str, dict[str, float]]) -> dict[str, float]:
-    """One frame's stage scores as flat ``<stage>_<metric>`` columns (a line of stages.csv)."""
-    return {f"{stage}_{key}": value for stage, values in stage_scores.items() for key, value in values.items()}
-
-
-def mean_metrics(values: list[dict[str, float]]) -> dict[str, float]:
-    """Key-wise mean over frames, ignoring NaN; NaN where no frame has a value."""
-    keys = list(dict.fromkeys(k for v in values for k in v))
-    means = {}
-    for key in keys:
-        column = np.array([v.get(key, np.nan) for v in values], dtype=np.float64)
-        finite = column[~np.isnan(column)]
-        means[key] = float(finite.mean()) if finite.size else float("nan")
-    return means
-
-
 # --- writing ----------------------------------------------------------------------------------
 
 
@@ -332,16 +379,6 @@ def write_summary(out: Path, summary: dict[str, dict[str, float]], model: str, n
     (out / "summary.md").write_text(markdown_table(summary, model, notes))
     summary_lines = [{"row": row, **values} for row, values in summary.items()]
     write_csv(out / "summary.csv", summary_lines, ("row", *METRIC_COLUMNS))
-
-
-def write_frames(out: Path, scores: FrameScores) -> None:
-    """frames.csv and, where GHOST ran, stages.json and stages.csv."""
-    write_csv(out / "frames.csv", scores.lines, ("frame", "row", "scale", "shift", *METRIC_COLUMNS, "error"))
-    stage_summary = {stage: mean_metrics(values) for stage, values in scores.stages.items()}
-    if stage_summary:
-        write_json(out / "stages.json", stage_summary)
-        columns = list(dict.fromkeys(k for line in scores.stage_lines for k in line))
-        write_csv(out / "stages.csv", scores.stage_lines, columns)
 
 
 def markdown_table(summary: dict[str, dict[str, float]], model: str, notes: Sequence[str] = ()) -> str:

@@ -37,7 +37,7 @@ def test_stages_csv_holds_the_per_frame_scores_behind_stages_json(two_evals):
     predicted, _ = two_evals
     lines = (predicted / "stages.csv").read_text().splitlines()
     header = lines[0].split(",")
-    assert header[0] == "frame" and "transdino_miou" in header and "transdecomp_l1" in header and len(lines) == 4
+    assert header[:2] == ["index", "frame"] and {"transdino_miou", "transdecomp_l1"} <= set(header) and len(lines) == 4
     column = header.index("transdino_miou")
     per_frame = [float(line.split(",")[column]) for line in lines[1:]]
     stages = json.loads((predicted / "stages.json").read_text())

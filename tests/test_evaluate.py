@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import re
 
 import numpy as np
 import pytest
@@ -199,3 +200,65 @@ def test_blurred_inputs_reach_the_pipeline(synth_val_dir, frames, tmp_path):
     assert "Gaussian of sigma" not in (outputs["0"] / "summary.md").read_text()
     opaque = [json.loads((outputs[b] / "summary.json").read_text())["opaque"] for b in ("0", "1.5")]
     assert opaque[0] == opaque[1]
+
+
+def test_shards_merged_equal_one_run(synth_val_dir, frames, tmp_path):
+    """Three shards of four frames, merged, give the files one run writes: the same lines, the same summary."""
+    frames = [open_dataset(synth_val_dir)[i] for i in range(4)]
+    write_maps(tmp_path / "depth", frames)
+    model = get_depth_model(f"file:{tmp_path / 'depth'}")
+    options = dict(limit=4, progress=False)
+    whole = evaluate(synth_val_dir, model, OraclePipeline(frames), tmp_path / "whole", **options)
+    shards = [tmp_path / f"shard{i}" for i in range(3)]
+    for i, out in enumerate(shards):
+        evaluate(synth_val_dir, model, OraclePipeline(frames), out, shard=(i, 3), **options)
+    assert [len(read_csv(out / "frames.csv")) for out in shards] == [2 * 3, 3, 3]  # frames 0 and 3; 1; 2
+    assert "(shard 1/3 of 4)" in (shards[1] / "summary.md").read_text()
+
+    from ghost.evaluate import merge
+
+    merged = merge(shards[::-1], tmp_path / "merged")  # any order
+    assert merged == whole
+    for name in ("frames.csv", "stages.csv", "summary.json", "stages.json", "summary.md"):
+        assert (tmp_path / "merged" / name).read_text() == (tmp_path / "whole" / name).read_text(), name
+    with pytest.raises(ValueError, match="shards 0..2 once each"):
+        merge(shards[:2], tmp_path / "partial")
+    evaluate(synth_val_dir, model, None, tmp_path / "other", shard=(2, 3), **options)  # no GHOST: another run
+    with pytest.raises(ValueError, match="scored another run"):
+        merge([*shards[:2], tmp_path / "other"], tmp_path / "mixed")
+
+
+def test_a_killed_run_resumed_equals_one_run(synth_val_dir, tmp_path):
+    """`ghost eval` killed (SIGKILL) after some frames, then `--resume`d: the same files as an unbroken run."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    frames = [open_dataset(synth_val_dir)[i] for i in range(6)]
+    write_maps(tmp_path / "depth", frames)
+    command = [sys.executable, "-m", "ghost.cli", "eval", "--data", str(synth_val_dir), "--limit", "6",
+               "--depth", f"file:{tmp_path / 'depth'}"]  # fmt: skip
+    assert subprocess.run([*command, "--out", str(tmp_path / "whole")], capture_output=True).returncode == 0
+
+    out = tmp_path / "killed"
+    run = subprocess.Popen([*command, "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and (not (out / "frames.csv").is_file() or len(read_csv(out / "frames.csv")) < 6):
+        time.sleep(0.05)  # two frames of three rows each are on disk
+    os.kill(run.pid, signal.SIGKILL)
+    run.wait()
+    scored = len(read_csv(out / "frames.csv"))
+    assert 6 <= scored < 18 and not (out / "summary.json").exists(), "the kill came too late to test a resume"
+
+    again = subprocess.run([*command, "--out", str(out), "--resume"], capture_output=True, text=True)
+    assert again.returncode == 0, again.stderr
+    totals = re.findall(r"\| *\d+/(\d+) \[", again.stderr)  # the progress bar counts the frames left
+    assert totals and int(totals[-1]) == 6 - scored // 3, again.stderr[-500:]
+    for name in ("frames.csv", "stages.csv", "summary.json", "stages.json"):
+        assert (out / name).read_text() == (tmp_path / "whole" / name).read_text(), name
+    # Resuming into a folder of another run is refused, not mixed.
+    fewer = [*command, "--limit", "5", "--out", str(out), "--resume"]  # the last --limit counts
+    other = subprocess.run(fewer, capture_output=True, text=True)
+    assert other.returncode == 2 and "holds another run" in other.stderr
