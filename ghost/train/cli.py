@@ -239,15 +239,11 @@ def _load_caches(paths: list[Path], size: tuple[int, int], cache: Path):
     return concat_caches([build_cache(p, size, cache) for p in paths])
 
 
-def cmd_train(args: argparse.Namespace) -> int:
-    import torch
-
-    from ghost.train.loop import TrainConfig, train
-
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    args.out.mkdir(parents=True, exist_ok=True)
-    log_file = (args.out / "train.log").open("a")
+def _main_log(out: Path, main: bool):
+    """A log function that prints and appends to OUT/train.log in the main process, and is silent elsewhere."""
+    if not main:
+        return lambda message: None
+    log_file = (out / "train.log").open("a")
 
     def log(message: str) -> None:
         line = f"[{time.strftime('%H:%M:%S')}] {message}"
@@ -255,12 +251,32 @@ def cmd_train(args: argparse.Namespace) -> int:
         log_file.write(line + "\n")
         log_file.flush()
 
+    return log
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    import torch
+
+    from ghost.train.distributed import barrier, join_from_environment, leave
+    from ghost.train.loop import TrainConfig, train
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    ranks = join_from_environment()  # under torchrun: this process's rank among WORLD_SIZE
+    args.out.mkdir(parents=True, exist_ok=True)
+    log = _main_log(args.out, ranks.main)
     log("ghost train " + " ".join(sys.argv[3:] if sys.argv[1:3] == ["train", args.stage] else sys.argv[1:]))
+    if ranks.world > 1:
+        log(f"{ranks.world} processes (torchrun), backend gloo; batch {args.batch_size} split over them")
     val_path = args.val or args.data[0].parent / "val"
     native = (192, 256)  # synth-v1's frames; augmentation crops from these
     t0 = time.time()
+    if not ranks.main:
+        barrier(ranks)  # rank 0 builds the caches first; the others then read them
     train_cache = _load_caches(args.data, native, args.cache)
     val_cache = _load_caches([val_path], native, args.cache)
+    if ranks.main:
+        barrier(ranks)
     log(
         f"data: {train_cache['rgb'].shape[0]} training frames, {val_cache['rgb'].shape[0]} validation frames "
         f"({time.time() - t0:.1f} s to load)"
@@ -285,11 +301,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         f"stage {args.stage}: {params / 1e6:.3f} M trainable parameters, "
         f"resolution {args.resolution[1]}x{args.resolution[0]}"
     )
-    recorder = _rerun_recorder(args.rerun, args.stage) if args.rerun else None
-    summary = train(task, config, args.out, resume=args.resume, log=log, on_epoch_end=recorder)
-    provenance = _provenance(args, summary, val_path)
-    task.export(args.out, provenance)
-    log(f"done: {summary['step']} steps in {summary['wall_time_s']:.0f} s; weights in {args.out}")
+    recorder = _rerun_recorder(args.rerun, args.stage) if args.rerun and ranks.main else None
+    summary = train(task, config, args.out, resume=args.resume, log=log, on_epoch_end=recorder, ranks=ranks)
+    if ranks.main:
+        task.export(args.out, {**_provenance(args, summary, val_path), "processes": ranks.world})
+        log(f"done: {summary['step']} steps in {summary['wall_time_s']:.0f} s; weights in {args.out}")
+    leave(ranks)
     return 0
 
 
@@ -413,13 +430,11 @@ def cmd_average(args: argparse.Namespace) -> int:
 
 def cmd_export(args: argparse.Namespace) -> int:
     """Export OUT/checkpoint as if the run had ended there (its provenance says so)."""
-    from safetensors.torch import load_file
-
+    from ghost.train.loop import read_checkpoint
     from ghost.train.stages import save_run_stage
 
     folder = args.run / "checkpoint"
-    scalars = json.loads((folder / "state.json").read_text())
-    tensors = load_file(str(folder / "state.safetensors"))
+    scalars, tensors = read_checkpoint(folder)
     names = sorted({k.split(".")[1] for k in tensors if k.startswith("model.")})
     for name in names:
         prefix = f"model.{name}."

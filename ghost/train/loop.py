@@ -5,9 +5,18 @@ from a generator seeded with (seed, e), and the augmentation of step s from one 
 (seed, s). A run resumed at step s therefore sees exactly the batches the uninterrupted run would
 have seen; with the model, optimizer and torch RNG state restored, it continues bit-exactly.
 
-Checkpoints (``OUT/checkpoint/``): ``state.safetensors`` holds every tensor (``model.<module>.<key>``,
-``optim.<param index>.<key>``, ``rng.torch``), ``state.json`` every scalar (step, epoch, optimizer
-hyper-parameters, the running loss, the training config). Nothing is pickled.
+Checkpoints (``OUT/checkpoint/``): ``state-<step>.safetensors`` holds every tensor
+(``model.<module>.<key>``, ``optim.<param index>.<key>``, ``rng.torch`` and, under torchrun,
+``rng.torch.<rank>``), ``state.json`` every scalar (step, epoch, optimizer hyper-parameters, the running
+loss, the training config) and the name of that tensor file. state.json is replaced last and atomically,
+so a run killed at any moment leaves a complete checkpoint. Nothing is pickled.
+
+Under ``torchrun --nproc-per-node N`` (``ghost.train.distributed``) the same loop runs in N processes:
+``--batch-size`` stays the whole step's batch, ``EpochSampler`` (a DistributedSampler over the epoch
+order above) gives rank r every N-th frame of it, DistributedDataParallel averages the gradients, and
+rank r draws its augmentation and torch RNG from seed + r. So N processes take the steps one process
+takes, on the same frames; only the random augmentation and BatchNorm's batch statistics (over each
+process's share of the batch) differ.
 """
 
 from __future__ import annotations
@@ -26,6 +35,10 @@ from typing import Any, Protocol
 import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DistributedSampler
+
+from ghost.train.distributed import ALONE, Ranks, gather_rng_states, mean_over_ranks
 
 CHECKPOINT_DIR = "checkpoint"
 METRICS_CSV = "metrics.csv"
@@ -83,11 +96,47 @@ def epoch_order(seed: int, epoch: int, n: int) -> torch.Tensor:
     return torch.randperm(n, generator=_generator(seed, epoch, 7))
 
 
+class EpochSampler(DistributedSampler):
+    """``epoch_order`` shared among the processes: rank r takes frames r, r + N, r + 2N, ... of it.
+
+    The ranks' k-th batches of b frames are then together frames kNb .. (k+1)Nb - 1 of the order: the
+    k-th batch of one process with batch Nb. With one process this is ``epoch_order`` itself.
+    """
+
+    def __init__(self, num_items: int, ranks: Ranks, seed: int) -> None:
+        super().__init__(range(num_items), num_replicas=ranks.world, rank=ranks.rank, shuffle=True, seed=seed,
+                         drop_last=True)  # fmt: skip
+
+    def __iter__(self):
+        order = epoch_order(self.seed, self.epoch, len(self.dataset))[: self.total_size]
+        return iter(order[self.rank :: self.num_replicas].tolist())
+
+
+class _StepModule(nn.Module):
+    """A task's trainable networks as one module whose forward is the task's loss: what DDP wraps, so
+    that it sees every step's forward and averages the gradients of every network the task trains."""
+
+    def __init__(self, task: Task) -> None:
+        super().__init__()
+        self.networks = nn.ModuleDict(task.trainable)
+        self.task = task
+
+    def forward(self, indices: torch.Tensor, generator: torch.Generator):
+        return self.task.loss(indices, generator)
+
+
 def _parameters(task: Task) -> list[nn.Parameter]:
     return [p for name in sorted(task.trainable) for p in task.trainable[name].parameters() if p.requires_grad]
 
 
-def save_checkpoint(folder: Path, task: Task, optimizer: torch.optim.Optimizer, scalars: dict[str, Any]) -> None:
+def save_checkpoint(
+    folder: Path,
+    task: Task,
+    optimizer: torch.optim.Optimizer,
+    scalars: dict[str, Any],
+    rng_states: list[torch.Tensor] | None = None,
+) -> None:
+    """Write the checkpoint (see the module docstring); ``rng_states``: every rank's, rank 0 first."""
     folder.mkdir(parents=True, exist_ok=True)
     tensors: dict[str, torch.Tensor] = {}
     for name, module in task.trainable.items():
@@ -97,26 +146,33 @@ def save_checkpoint(folder: Path, task: Task, optimizer: torch.optim.Optimizer, 
     for index, entry in state["state"].items():
         for key, value in entry.items():
             tensors[f"optim.{index}.{key}"] = torch.as_tensor(value).detach().contiguous().clone()
-    tensors["rng.torch"] = torch.get_rng_state()
+    for rank, rng in enumerate(rng_states or [torch.get_rng_state()]):
+        tensors["rng.torch" if rank == 0 else f"rng.torch.{rank}"] = rng
     groups = [{k: v for k, v in g.items()} for g in state["param_groups"]]
-    tmp = folder / "state.safetensors.tmp"
-    save_file(tensors, str(tmp))
-    tmp.replace(folder / "state.safetensors")
+    name = f"state-{scalars['step']:08d}.safetensors"
+    save_file(tensors, str(folder / name))
     # The networks' configs, so `ghost train export` rebuilds the same shapes (presets may be overridden).
     configs = {
         name: dataclasses.asdict(m.config)
         for name, m in task.trainable.items()
         if dataclasses.is_dataclass(getattr(m, "config", None))
     }
-    (folder / "state.json.tmp").write_text(
-        json.dumps({**scalars, "param_groups": groups, "networks": configs}, indent=2)
-    )
-    (folder / "state.json.tmp").replace(folder / "state.json")
+    record = {**scalars, "tensors": name, "param_groups": groups, "networks": configs}
+    (folder / "state.json.tmp").write_text(json.dumps(record, indent=2))
+    (folder / "state.json.tmp").replace(folder / "state.json")  # from here on the checkpoint is this one
+    for old in folder.glob("state*.safetensors"):
+        if old.name != name:
+            old.unlink()
 
 
-def load_checkpoint(folder: Path, task: Task, optimizer: torch.optim.Optimizer) -> dict[str, Any]:
-    tensors = load_file(str(folder / "state.safetensors"))
+def read_checkpoint(folder: Path) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    """(state.json's scalars, the tensors of the file it names) of a checkpoint folder."""
     scalars = json.loads((folder / "state.json").read_text())
+    return scalars, load_file(str(folder / scalars.pop("tensors", "state.safetensors")))
+
+
+def load_checkpoint(folder: Path, task: Task, optimizer: torch.optim.Optimizer, ranks: Ranks = ALONE) -> dict[str, Any]:
+    scalars, tensors = read_checkpoint(folder)
     for name, module in task.trainable.items():
         prefix = f"model.{name}."
         module.load_state_dict({k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}, strict=True)
@@ -127,27 +183,28 @@ def load_checkpoint(folder: Path, task: Task, optimizer: torch.optim.Optimizer) 
             optim_state.setdefault(int(index), {})[name] = value
     optimizer.load_state_dict({"state": optim_state, "param_groups": scalars.pop("param_groups")})
     scalars.pop("networks", None)
-    torch.set_rng_state(tensors["rng.torch"])
+    torch.set_rng_state(tensors.get(f"rng.torch.{ranks.rank}", tensors["rng.torch"]))
     return scalars
 
 
-def _resume(ckpt: Path, task: Task, optimizer, log: Callable[[str], None], total: int):
+def _resume(ckpt: Path, task: Task, optimizer, log: Callable[[str], None], total: int, ranks: Ranks):
     """(step, wall time so far, running loss) of the checkpoint in ``ckpt``, loaded into task and
     optimizer; a fresh start when there is none."""
     if not (ckpt / "state.json").is_file():
         log(f"nothing to resume in {ckpt}; starting from scratch")
         return 0, 0.0, None
-    scalars = load_checkpoint(ckpt, task, optimizer)
+    scalars = load_checkpoint(ckpt, task, optimizer, ranks)
     log(f"resumed from {ckpt} at step {scalars['step']}/{total}")
     return scalars["step"], scalars["wall_time_s"], scalars.get("running_loss")
 
 
-def _optimisation_step(task: Task, optimizer, params, config: TrainConfig, indices, lr: float, step: int):
+def _optimisation_step(step_module: nn.Module, optimizer, params, config: TrainConfig, indices, lr: float,
+                       step: int, ranks: Ranks):  # fmt: skip
     """One AdamW step on the batch ``indices`` at learning rate ``lr``; returns (loss, the loss terms)."""
     for group in optimizer.param_groups:
         group["lr"] = lr
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=config.bf16):
-        loss, logs = task.loss(indices, _generator(config.seed, step, 11))
+        loss, logs = step_module(indices, _generator(config.seed + ranks.rank, step, 11))
     optimizer.zero_grad(set_to_none=True)
     loss.float().backward()
     if config.grad_clip:
@@ -165,6 +222,21 @@ def _validate(task: Task) -> dict[str, float]:
     for module in task.trainable.values():
         module.train()
     return metrics
+
+
+def _progress_bar(stop: int, step: int):
+    from tqdm import tqdm
+
+    return tqdm(total=stop, initial=step, dynamic_ncols=True, mininterval=1.0 if sys.stderr.isatty() else 30.0)
+
+
+def _end_epoch(task: Task, row: dict[str, Any], csv_path: Path, log: Callable[[str], None], on_epoch_end) -> None:
+    """Validate, and put the epoch's line in metrics.csv, the log and ``on_epoch_end``."""
+    row = {**row, **_validate(task)}
+    _append_row(csv_path, row)
+    log(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()))
+    if on_epoch_end is not None:
+        on_epoch_end(row["step"], row)
 
 
 def _append_row(csv_path: Path, row: dict[str, Any]) -> None:
@@ -185,25 +257,34 @@ def train(
     log: Callable[[str], None] = print,
     on_epoch_end: Callable[[int, dict[str, float]], None] | None = None,
     progress: bool = True,
+    ranks: Ranks = ALONE,
 ) -> dict[str, Any]:
-    """Train ``task`` and write ``OUT/metrics.csv`` and ``OUT/checkpoint/``; returns a summary."""
+    """Train ``task`` and write ``OUT/metrics.csv`` and ``OUT/checkpoint/``; returns a summary.
+
+    ``ranks``: this process's place under torchrun (``ghost.train.distributed``); only rank 0 logs,
+    validates and writes.
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(config.seed)
+    if config.batch_size % ranks.world:
+        raise ValueError(f"--batch-size {config.batch_size} does not split over {ranks.world} processes")
+    local_batch = config.batch_size // ranks.world
+    log = log if ranks.main else (lambda _: None)
+    torch.manual_seed(config.seed + ranks.rank)
     params = _parameters(task)
     optimizer = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
     steps_per_epoch = task.num_items // config.batch_size
     total = steps_per_epoch * config.epochs
     ckpt = out / CHECKPOINT_DIR
-    step, wall_before, running = _resume(ckpt, task, optimizer, log, total) if resume else (0, 0.0, None)
+    step, wall_before, running = _resume(ckpt, task, optimizer, log, total, ranks) if resume else (0, 0.0, None)
+    step_module = _StepModule(task)
+    if ranks.world > 1:  # after the resume: DDP starts every rank from rank 0's weights
+        step_module = DistributedDataParallel(step_module)
+    sampler = EpochSampler(task.num_items, ranks, config.seed)
     csv_path = out / METRICS_CSV
     start = time.time()
     stop = total if config.max_steps is None else min(total, config.max_steps)
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=stop, initial=step, dynamic_ncols=True, mininterval=1.0 if sys.stderr.isatty() else 30.0)
+    bar = _progress_bar(stop, step) if progress and ranks.main else None
 
     def scalars_now() -> dict[str, Any]:
         wall = wall_before + time.time() - start
@@ -212,26 +293,29 @@ def train(
 
     for module in task.trainable.values():
         module.train()
+    order, order_epoch = None, None
     while step < stop:
         epoch, within = divmod(step, steps_per_epoch)
-        order = epoch_order(config.seed, epoch, task.num_items)
-        indices = order[within * config.batch_size : (within + 1) * config.batch_size]
+        if epoch != order_epoch:
+            sampler.set_epoch(epoch)
+            order, order_epoch = torch.tensor(list(sampler)), epoch
+        indices = order[within * local_batch : (within + 1) * local_batch]
         lr = cosine_lr(step, total, config.lr, config.lr_min)
-        value, logs = _optimisation_step(task, optimizer, params, config, indices, lr, step)
+        value, logs = _optimisation_step(step_module, optimizer, params, config, indices, lr, step, ranks)
+        value = mean_over_ranks(value, ranks)
         step += 1
         running = value if running is None or not math.isfinite(running) else 0.98 * running + 0.02 * value
         if bar is not None:
             bar.update(1)
             bar.set_postfix(loss=f"{running:.4f}", lr=f"{lr:.2e}", refresh=False)
         if step % config.checkpoint_every == 0 or step == stop:
-            save_checkpoint(ckpt, task, optimizer, scalars_now())
-        if step % steps_per_epoch == 0 or step == stop:
+            rng_states = gather_rng_states(ranks)  # every rank takes part; rank 0 writes
+            if ranks.main:
+                save_checkpoint(ckpt, task, optimizer, scalars_now(), rng_states)
+        if ranks.main and (step % steps_per_epoch == 0 or step == stop):
             row = {"epoch": step / steps_per_epoch, "step": step, "lr": lr, "train_loss": running,
-                   "wall_time_s": round(wall_before + time.time() - start, 1), **logs, **_validate(task)}  # fmt: skip
-            _append_row(csv_path, row)
-            log(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()))
-            if on_epoch_end is not None:
-                on_epoch_end(step, row)
+                   "wall_time_s": round(wall_before + time.time() - start, 1), **logs}  # fmt: skip
+            _end_epoch(task, row, csv_path, log, on_epoch_end)
     if bar is not None:
         bar.close()
     return scalars_now()
