@@ -174,7 +174,8 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--limit", type=int, help="score only the first N frames")
     parser.add_argument("--shard", default="0/1", metavar="I/N",
-                        help="score every N-th frame from the I-th (`ghost eval merge` joins the N)")  # fmt: skip
+                        help="score every N-th frame from the I-th (`ghost eval merge` joins the N); env: "
+                             "torchrun's RANK/WORLD_SIZE, into OUT/shard-I-of-N")  # fmt: skip
     parser.add_argument("--resume", action="store_true",
                         help="keep the frames --out already has (a killed run) and score the rest")  # fmt: skip
     parser.add_argument("--out", type=Path, required=True, help="output folder for summary.* and frames.csv")
@@ -209,11 +210,15 @@ def run_eval_command(args: argparse.Namespace) -> int:
 
     try:
         shard = parse_shard(getattr(args, "shard", "0/1"))
+        out = Path(args.out)
+        if getattr(args, "shard", "") == "env":  # one process of many: its own folder, its own GPU
+            out = out / f"shard-{shard[0]}-of-{shard[1]}"
+            _use_local_gpu()
         depth_model = get_depth_model(args.depth, **depth_model_options(args))
         pipeline = GhostPipeline.from_pretrained(args.weights if args.weights is not None else default_weights_dir())
         # getattr: callers that build the Namespace by hand may leave out the newer flags.
         summary = evaluate(
-            args.data, depth_model, pipeline, args.out,
+            args.data, depth_model, pipeline, out,
             ablate=args.ablate, limit=args.limit, align=getattr(args, "align", "scale_shift"),
             gt_normals=getattr(args, "gt_normals", "stored"), gt_mask=getattr(args, "gt_mask", False),
             input_blur=getattr(args, "blur", 0.0), shard=shard, resume=getattr(args, "resume", False),
@@ -221,8 +226,18 @@ def run_eval_command(args: argparse.Namespace) -> int:
     except (FileNotFoundError, ValueError) as error:
         print(f"ghost eval: {error}", file=sys.stderr)
         return 2
-    print((Path(args.out) / "summary.md").read_text())
+    print((out / "summary.md").read_text())
     return 0 if summary else 1
+
+
+def _use_local_gpu() -> None:
+    """Under torchrun, make "cuda" mean this process's GPU (LOCAL_RANK), so that N processes use N GPUs."""
+    import os
+
+    import torch
+
+    if torch.cuda.is_available() and "LOCAL_RANK" in os.environ:
+        torch.cuda.set_device(int(os.environ["LOCAL_RANK"]) % torch.cuda.device_count())
 
 
 def add_compare_arguments(parser: argparse.ArgumentParser) -> None:

@@ -63,7 +63,11 @@ class RunInfo:
 
 
 def parse_shard(text: str) -> tuple[int, int]:
-    """``"I/N"`` -> (I, N), with 0 <= I < N."""
+    """``"I/N"`` -> (I, N), with 0 <= I < N; ``"env"`` -> (RANK, WORLD_SIZE) that torchrun sets."""
+    if text == "env":
+        if "RANK" not in os.environ or "WORLD_SIZE" not in os.environ:
+            raise ValueError("--shard env reads RANK and WORLD_SIZE, which torchrun sets: run under torchrun")
+        text = f"{os.environ['RANK']}/{os.environ['WORLD_SIZE']}"
     try:
         i, n = (int(part) for part in text.split("/"))
     except ValueError:

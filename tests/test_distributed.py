@@ -136,14 +136,39 @@ def test_ghost_train_runs_unchanged_under_torchrun(tmp_path):
                 for path in sorted(folder.iterdir())[:4]:
                     shutil.copy(path, tmp_path / split / folder.name / path.name)
     out = tmp_path / "run"
-    command = [*TORCHRUN, "-m", "ghost.cli", "train", "transdecomp", "--data", str(tmp_path / "train"),
+    command = [*TORCHRUN, "-m", "ghost.cli", "train", "transdino", "--data", str(tmp_path / "train"),
                "--val", str(tmp_path / "val"), "--out", str(out), "--resolution", "32x32", "--epochs", "1",
-               "--batch-size", "2", "--cache", str(tmp_path / "cache"), "--no-bf16"]  # fmt: skip
+               "--batch-size", "4", "--cache", str(tmp_path / "cache"), "--no-bf16"]  # fmt: skip
     done = subprocess.run(
         command, capture_output=True, text=True, timeout=600, env={**os.environ, "OMP_NUM_THREADS": "1"}
     )
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     log = (out / "train.log").read_text()
     assert "2 processes (torchrun), backend gloo" in log and log.count("ghost train") == 1  # rank 0 alone logs
-    assert (out / "transdecomp.safetensors").is_file() and '"processes": 2' in (out / "transdecomp.json").read_text()
+    assert (out / "transdino.safetensors").is_file() and '"processes": 2' in (out / "transdino.json").read_text()
     assert len((out / "metrics.csv").read_text().splitlines()) == 2
+
+
+@pytest.mark.skipif(not SYNTH.is_dir() and not REQUIRE_SHARED_DATA, reason=f"needs synth-v1 at {SYNTH}")
+def test_eval_shards_under_torchrun_merge_to_one_run(tmp_path):
+    """The docs' recipe: `torchrun ... ghost eval --shard env`, then `ghost eval merge`, equals one run."""
+    from test_evaluate import write_maps
+
+    from ghost.data import open_dataset
+
+    write_maps(tmp_path / "depth", [open_dataset(SYNTH / "val")[i] for i in range(3)])
+    common = ["eval", "--data", str(SYNTH / "val"), "--limit", "3", "--depth", f"file:{tmp_path / 'depth'}"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    sharded = subprocess.run([*TORCHRUN, "-m", "ghost.cli", *common, "--shard", "env", "--out", str(tmp_path / "s")],
+                             capture_output=True, text=True, timeout=600, env=env)  # fmt: skip
+    assert sharded.returncode == 0, sharded.stdout[-2000:] + sharded.stderr[-2000:]
+    shards = sorted((tmp_path / "s").glob("shard-*-of-2"))
+    assert [p.name for p in shards] == ["shard-0-of-2", "shard-1-of-2"]
+    ghost = [sys.executable, "-m", "ghost.cli"]
+    merged = subprocess.run([*ghost, "eval", "merge", *map(str, shards), "--out", str(tmp_path / "merged")],
+                            capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert merged.returncode == 0, merged.stderr
+    one = subprocess.run([*ghost, *common, "--out", str(tmp_path / "one")], capture_output=True, timeout=600)
+    assert one.returncode == 0
+    for name in ("frames.csv", "stages.csv", "summary.json", "summary.md"):
+        assert (tmp_path / "merged" / name).read_text() == (tmp_path / "one" / name).read_text(), name

@@ -279,7 +279,9 @@ def train(
     step, wall_before, running = _resume(ckpt, task, optimizer, log, total, ranks) if resume else (0, 0.0, None)
     step_module = _StepModule(task)
     if ranks.world > 1:  # after the resume: DDP starts every rank from rank 0's weights
-        step_module = DistributedDataParallel(step_module)
+        # Some networks hold parameters a stage's loss does not reach (TransDINO's shared trunk when it
+        # reads the backbone's maps): DDP must look for them each step rather than wait for their grads.
+        step_module = DistributedDataParallel(step_module, find_unused_parameters=True)
     sampler = EpochSampler(task.num_items, ranks, config.seed)
     csv_path = out / METRICS_CSV
     start = time.time()
