@@ -173,6 +173,8 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
         help="blur every input photo by a Gaussian of this sigma first (robustness to a render's noise)",
     )
     parser.add_argument("--limit", type=int, help="score only the first N frames")
+    parser.add_argument("--every", type=int, default=1, metavar="N",
+                        help="ClearPose: keep every N-th frame of each scene (paper's sparse views: 500)")  # fmt: skip
     parser.add_argument("--shard", default="0/1", metavar="I/N",
                         help="score every N-th frame from the I-th (`ghost eval merge` joins the N); env: "
                              "torchrun's RANK/WORLD_SIZE, into OUT/shard-I-of-N")  # fmt: skip
@@ -203,6 +205,7 @@ def run_eval_merge_command(args: argparse.Namespace) -> int:
 def run_eval_command(args: argparse.Namespace) -> int:
     """Run ``ghost eval`` from parsed arguments; print the table; 0 on success, 2 on a setup error."""
     from ghost.checkpoint import default_weights_dir
+    from ghost.data import open_dataset
     from ghost.downstream import get_depth_model
     from ghost.eval_files import parse_shard
     from ghost.evaluate import evaluate
@@ -217,8 +220,9 @@ def run_eval_command(args: argparse.Namespace) -> int:
         depth_model = get_depth_model(args.depth, **depth_model_options(args))
         pipeline = GhostPipeline.from_pretrained(args.weights if args.weights is not None else default_weights_dir())
         # getattr: callers that build the Namespace by hand may leave out the newer flags.
+        data = open_dataset(args.data, every=getattr(args, "every", 1))
         summary = evaluate(
-            args.data, depth_model, pipeline, out,
+            data, depth_model, pipeline, out,
             ablate=args.ablate, limit=args.limit, align=getattr(args, "align", "scale_shift"),
             gt_normals=getattr(args, "gt_normals", "stored"), gt_mask=getattr(args, "gt_mask", False),
             input_blur=getattr(args, "blur", 0.0), shard=shard, resume=getattr(args, "resume", False),

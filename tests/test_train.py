@@ -445,3 +445,13 @@ def test_average_command_reports_a_setup_error_with_exit_code_2(tmp_path, capsys
     assert main(["train", "average", "--stage", "transdecomp", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
     assert capsys.readouterr().err == "ghost train: ghost train average needs two runs or more\n"
     assert not (tmp_path / "o").exists()
+
+
+def test_resume_names_the_run_and_refuses_two(tmp_path, capsys):
+    from ghost.cli import main
+
+    common = ["train", "transdecomp", "--data", str(tmp_path / "none")]
+    assert main([*common, "--resume", str(tmp_path / "a"), "--out", str(tmp_path / "b")]) == 2
+    assert "name different runs" in capsys.readouterr().err
+    assert main(common) == 2
+    assert "--out DIR (or --resume DIR)" in capsys.readouterr().err

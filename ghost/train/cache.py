@@ -38,17 +38,21 @@ def decode(field: str, tensor: torch.Tensor) -> torch.Tensor:
     return tensor.float()
 
 
-def build_cache(data: str | Path, size: tuple[int, int], cache_dir: str | Path) -> dict[str, torch.Tensor]:
+def build_cache(
+    data: str | Path, size: tuple[int, int], cache_dir: str | Path, *, every: int = 1
+) -> dict[str, torch.Tensor]:
     """Stacked fields of every frame under ``data`` at ``size`` (H, W), plus ``K`` (N, 3, 3).
 
-    A field appears only if every frame has it. Reuses ``cache_dir``'s file when present.
+    A field appears only if every frame has it. ``every``: ClearPose's frame sampling (``open_dataset``).
+    Reuses ``cache_dir``'s file when present.
     """
     data = Path(data).resolve()
     tag = hashlib.sha1(str(data).encode()).hexdigest()[:8]
-    path = Path(cache_dir) / f"{data.name}-{tag}-{size[0]}x{size[1]}.safetensors"
+    sampled = "" if every == 1 else f"-every{every}"
+    path = Path(cache_dir) / f"{data.name}-{tag}{sampled}-{size[0]}x{size[1]}.safetensors"
     if path.is_file():
         return load_file(str(path))
-    tensors = encode_samples(open_dataset(data), size)
+    tensors = encode_samples(open_dataset(data, every=every), size)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
     save_file(tensors, str(tmp))

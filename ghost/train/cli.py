@@ -61,7 +61,9 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
         help="training split (repeatable: e.g. synth-v1/train and synth-v1/train-env)",
     )
     p.add_argument("--val", type=Path, help="validation split (default: DATA/../val)")
-    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--every", type=int, default=1, metavar="N",
+                   help="ClearPose: keep every N-th frame of each scene (the paper's subset: 500)")  # fmt: skip
+    p.add_argument("--out", type=Path, help="the run's folder (or give it to --resume)")
     p.add_argument("--size", choices=("lite", "full"), default="lite")
     p.add_argument(
         "--resolution", type=_size, default=(256, 256), metavar="WxH", help="training input size (paper: 256x256)"
@@ -73,7 +75,8 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--checkpoint-every", type=int, default=200)
     p.add_argument("--max-steps", type=int, help="stop after this many steps (the schedule still spans --epochs)")
-    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint")
+    p.add_argument("--resume", nargs="?", const=True, default=False, type=Path, metavar="RUN_DIR",
+                   help="continue from the last checkpoint of RUN_DIR (default: --out)")  # fmt: skip
     p.add_argument("--no-bf16", dest="bf16", action="store_false", help="train in fp32 (default: bf16 autocast)")
     p.add_argument("--threads", type=int, help="torch threads (default: torch's choice)")
     p.add_argument("--cache", type=Path, default=DEFAULT_CACHE, help="decoded-dataset cache folder")
@@ -233,10 +236,10 @@ def _setup_error(error: ValueError) -> int:
     return 2
 
 
-def _load_caches(paths: list[Path], size: tuple[int, int], cache: Path):
+def _load_caches(paths: list[Path], size: tuple[int, int], cache: Path, every: int = 1):
     from ghost.train.cache import build_cache, concat_caches
 
-    return concat_caches([build_cache(p, size, cache) for p in paths])
+    return concat_caches([build_cache(p, size, cache, every=every) for p in paths])
 
 
 def _main_log(out: Path, main: bool):
@@ -262,6 +265,12 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
+    if isinstance(args.resume, Path):
+        if args.out is not None and args.out.resolve() != args.resume.resolve():
+            return _setup_error(ValueError(f"--resume {args.resume} and --out {args.out} name different runs"))
+        args.out = args.resume
+    if args.out is None:
+        return _setup_error(ValueError("give the run's folder: --out DIR (or --resume DIR)"))
     ranks = join_from_environment()  # under torchrun: this process's rank among WORLD_SIZE
     args.out.mkdir(parents=True, exist_ok=True)
     log = _main_log(args.out, ranks.main)
@@ -273,8 +282,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     t0 = time.time()
     if not ranks.main:
         barrier(ranks)  # rank 0 builds the caches first; the others then read them
-    train_cache = _load_caches(args.data, native, args.cache)
-    val_cache = _load_caches([val_path], native, args.cache)
+    train_cache = _load_caches(args.data, native, args.cache, args.every)
+    val_cache = _load_caches([val_path], native, args.cache, args.every)
     if ranks.main:
         barrier(ranks)
     log(
@@ -302,7 +311,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         f"resolution {args.resolution[1]}x{args.resolution[0]}"
     )
     recorder = _rerun_recorder(args.rerun, args.stage) if args.rerun and ranks.main else None
-    summary = train(task, config, args.out, resume=args.resume, log=log, on_epoch_end=recorder, ranks=ranks)
+    summary = train(task, config, args.out, resume=bool(args.resume), log=log, on_epoch_end=recorder, ranks=ranks)
     if ranks.main:
         task.export(args.out, {**_provenance(args, summary, val_path), "processes": ranks.world})
         log(f"done: {summary['step']} steps in {summary['wall_time_s']:.0f} s; weights in {args.out}")
@@ -343,6 +352,8 @@ def _provenance(args: argparse.Namespace, summary: dict, val_path: Path) -> dict
             provenance[option] = getattr(args, option)
     if getattr(args, "config", None):
         provenance["config_overrides"] = dict(args.config)
+    if getattr(args, "every", 1) != 1:
+        provenance["every"] = args.every
     for option in ("init", "backbone", "transdecomp_run", "dafnet_run"):
         if getattr(args, option, None) is not None:
             provenance[option] = str(getattr(args, option))
