@@ -35,11 +35,6 @@ class Box:
     def size(self) -> np.ndarray:
         return self.hi - self.lo
 
-    def corners(self) -> np.ndarray:
-        """The eight corners, (8, 3)."""
-        pick = np.array([[i >> 2 & 1, i >> 1 & 1, i & 1] for i in range(8)], bool)
-        return np.where(pick, self.hi, self.lo)
-
     def shifted(self, dx: float) -> Box:
         offset = np.array([dx, 0.0, 0.0])
         return Box(self.lo + offset, self.hi + offset)
@@ -60,10 +55,6 @@ def bulk_sample(points: np.ndarray, box: Box, count: int = 2000) -> np.ndarray:
     if len(inside) <= count:
         return inside
     return inside[np.linspace(0, len(inside) - 1, count).round().astype(np.int64)]
-
-
-def union(boxes: list[Box]) -> Box:
-    return Box(np.min([b.lo for b in boxes], axis=0), np.max([b.hi for b in boxes], axis=0))
 
 
 def side_by_side(boxes: dict[str, Box], gap: float) -> dict[str, float]:

@@ -42,7 +42,6 @@ def test_a_box_holds_the_bulk_of_a_cloud_not_its_flying_pixels():
     box = box_of(points)
     assert np.all(box.hi < 1.01) and np.all(box.lo > -1.01)
     assert box_of(np.full((3, 3), np.nan)) is None
-    assert box.corners().shape == (8, 3) and {tuple(c) for c in box.corners()} >= {tuple(box.lo), tuple(box.hi)}
 
 
 @pytest.mark.parametrize("aspect", [0.75, 1.5, 2.4])
