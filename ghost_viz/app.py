@@ -97,7 +97,8 @@ class GhostVizApp:
     ) -> None:
         self.engine = engine
         self.queue = ModelQueue()
-        # Decoding an upload can take hundreds of MB; one at a time bounds what concurrent uploads hold.
+        # Decoding an upload, or laying out a figure at 600 DPI, can take hundreds of MB: one at a time
+        # bounds what concurrent tabs hold.
         self.decode_queue = ModelQueue(max_pending=8, name="ghost-viz-decode")
         self.dataset = open_dataset(data) if data else self._bundled_samples()
         self.frame_names: list[str] = list(self.dataset.names) if self.dataset is not None else []

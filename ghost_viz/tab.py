@@ -68,22 +68,27 @@ def _lens(camera: Any) -> tuple[float, float]:
     return round(fov, 2), round(aspect, 2)
 
 
+SETTLE_S = 2.0  # after a fit, the browser's reports are of its camera on its way there, not of the person
+
+
 @dataclass(frozen=True)
 class AimedView:
-    """A view the app fitted: what it frames, for which lens, and where the camera was and went."""
+    """A view the app fitted: what it frames, for which lens, where it put the camera, and when."""
 
     points: np.ndarray
     lens: tuple[float, float]
-    positions: tuple[np.ndarray, ...]  # where the fit put the camera, and where it was before
+    position: np.ndarray
+    at: float  # time.monotonic() of the fit
+
+    def reached(self, camera: Any) -> bool:
+        """Whether the browser's camera is where the fit put it (it echoes the position back rounded)."""
+        here = getattr(camera, "position", None)
+        size = float(np.ptp(self.points, axis=0).max()) or 1.0
+        return here is None or bool(np.abs(np.asarray(here, float) - self.position).max() <= 1e-3 * size)
 
     def untouched(self, camera: Any) -> bool:
-        """Whether the person has left the camera alone: it is where the fit put it, or where it was
-        before (a report the browser sent before the fit reached it)."""
-        here = getattr(camera, "position", None)
-        if here is None:
-            return True
-        size = float(np.ptp(self.points, axis=0).max()) or 1.0
-        return any(np.abs(np.asarray(here, float) - p).max() <= 1e-3 * size for p in self.positions)
+        """Whether the person has left the camera alone: it is still settling, or where the fit put it."""
+        return time.monotonic() - self.at < SETTLE_S or self.reached(camera)
 
 
 def _seconds(timings: dict[str, float]) -> str:
@@ -548,12 +553,10 @@ class Tab:
         camera = self.client.camera
         fov, aspect = _lens(camera)
         pose = fit_camera(points, direction=oblique_direction(), fov_y=fov, aspect=aspect)
-        before = getattr(camera, "position", None)
         camera.up_direction = (0.0, -1.0, 0.0)
         camera.position = tuple(pose.position)
         camera.look_at = tuple(pose.look_at)
-        positions = (pose.position,) if before is None else (pose.position, np.asarray(before, float))
-        self._aimed = AimedView(points, (fov, aspect), positions)
+        self._aimed = AimedView(points, (fov, aspect), pose.position, time.monotonic())
 
     def reset_camera(self) -> None:
         """Look at every visible cloud, its title and its frustum from above, behind and to the left."""
@@ -613,9 +616,21 @@ class Tab:
         return renders
 
     def on_export_figure(self, fmt: str, event: viser.GuiEvent) -> None:
+        """The figure: the browser renders the clouds, then the layout runs on the app's decode queue, one
+        figure at a time whoever asks (at 600 DPI one takes seconds and several hundred MB)."""
         result = self._result()
         dpi = int(self.panels.export.figure_dpi.value)
-        data = figure_bytes(result, self.render_clouds(), fmt=fmt, dpi=dpi)
+        note = self.client.add_notification(
+            "Figure", f"Rendering the clouds, then the {fmt.upper()} at {dpi} DPI…", loading=True,
+            with_close_button=False,
+        )  # fmt: skip
+        try:
+            renders = self.render_clouds()
+            data = self.app.decode_queue.submit(
+                lambda: figure_bytes(result, renders, fmt=fmt, dpi=dpi), owner=self
+            ).result()
+        finally:
+            note.remove()
         self._send(f"ghost-{export.safe_stem(result.sample.name)}-figure.{fmt}", data)
 
     def on_export_cloud(self, name: str, event: viser.GuiEvent) -> None:

@@ -136,7 +136,7 @@ def test_upload_a_cleargrasp_frame_in_a_real_browser(app, page, cleargrasp_real_
     boxes = _scene_boxes(tab)
     for left, right in zip(boxes, boxes[1:]):
         assert left[1] < right[0], f"clouds overlap along x: {boxes}"
-    _wait(lambda: tab._aimed is not None and tab._aimed.untouched(tab.client.camera), "the fitted view")
+    _wait(lambda: tab._aimed is not None and tab._aimed.reached(tab.client.camera), "the fitted view")
     _assert_in_view(tab)
 
     # Upload and run notifications are gone once the run has ended.
