@@ -279,8 +279,8 @@ def train(
     step, wall_before, running = _resume(ckpt, task, optimizer, log, total, ranks) if resume else (0, 0.0, None)
     step_module = _StepModule(task)
     if ranks.world > 1:  # after the resume: DDP starts every rank from rank 0's weights
-        # Some networks hold parameters a stage's loss does not reach (TransDINO's shared trunk when it
-        # reads the backbone's maps): DDP must look for them each step rather than wait for their grads.
+        # Some stages hold parameters their loss does not reach (TransDINO does): DDP must look for them
+        # each step rather than wait for gradients that never come.
         step_module = DistributedDataParallel(step_module, find_unused_parameters=True)
     sampler = EpochSampler(task.num_items, ranks, config.seed)
     csv_path = out / METRICS_CSV
