@@ -1,5 +1,7 @@
 """Camera geometry as pure NumPy functions: intrinsics, back-projection, normals, alignment, export.
 
+Aligning a multi-view reconstruction (Sim(3) by Umeyama, then ICP) is here too; its ICP is open3d's.
+
 Conventions (the project's, see ``ghost.layers``): the OpenCV camera frame (x right, y down,
 z forward); depth is z-depth in metres with 0 = invalid; ``K`` is a float64 (3, 3) matrix for the
 image it belongs to; pixel (u, v) = (column, row) and integer coordinates are pixel *centres*, so
@@ -9,6 +11,7 @@ the image spans [-0.5, W - 0.5] and its centre is ((W - 1) / 2, (H - 1) / 2).
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
@@ -234,6 +237,83 @@ def align_depth(
         raise ValueError(f"unknown alignment mode {mode!r}; expected 'scale_shift' or 'scale'")
     aligned = np.where(pred_ok, scale * pred + shift, 0.0).astype(np.float32)
     return aligned, float(scale), float(shift)
+
+
+# --- aligning a reconstruction to the ground truth ------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Similarity:
+    """x -> scale * R x + t: a reconstruction's frame onto the ground truth's (the paper's Sim(3))."""
+
+    scale: float
+    rotation: np.ndarray  # (3, 3), det +1
+    translation: np.ndarray  # (3,)
+
+    def apply(self, points: np.ndarray) -> np.ndarray:
+        return self.scale * np.asarray(points, np.float64) @ self.rotation.T + self.translation
+
+    def matrix(self) -> np.ndarray:
+        m = np.eye(4)
+        m[:3, :3], m[:3, 3] = self.scale * self.rotation, self.translation
+        return m
+
+    @classmethod
+    def from_matrix(cls, m: np.ndarray) -> Similarity:
+        scale = float(np.cbrt(np.linalg.det(m[:3, :3])))
+        return cls(scale, m[:3, :3] / scale, m[:3, 3].copy())
+
+
+def umeyama(source: np.ndarray, target: np.ndarray, *, with_scale: bool = True) -> Similarity:
+    """The similarity that takes ``source`` (N, 3) onto ``target`` (N, 3) in least squares (Umeyama, 1991).
+
+    A reflection is never returned: when the best orthogonal map would mirror, the rotation flips the
+    axis of the smallest singular value instead. Needs three points that are not on one line.
+    """
+    source, target = np.asarray(source, np.float64), np.asarray(target, np.float64)
+    if source.shape != target.shape or source.ndim != 2 or source.shape[1] != 3 or len(source) < 3:
+        raise ValueError(f"umeyama needs two (N >= 3, 3) arrays of matching points, got {source.shape}, {target.shape}")
+    mu_s, mu_t = source.mean(axis=0), target.mean(axis=0)
+    xs, xt = source - mu_s, target - mu_t
+    u, d, vt = np.linalg.svd(xt.T @ xs / len(source))
+    flip = np.diag([1.0, 1.0, np.sign(np.linalg.det(u) * np.linalg.det(vt)) or 1.0])
+    rotation = u @ flip @ vt
+    variance = np.mean(np.sum(xs**2, axis=1))
+    if variance == 0:
+        raise ValueError("umeyama: the source points all coincide")
+    scale = float(np.trace(np.diag(d) @ flip) / variance) if with_scale else 1.0
+    return Similarity(scale, rotation, mu_t - scale * rotation @ mu_s)
+
+
+def icp_refine(
+    points: np.ndarray, gt_points: np.ndarray, start: Similarity, *, threshold: float, iterations: int = 50
+) -> Similarity:
+    """``start`` refined by point-to-point ICP with scale (open3d), pairing points closer than ``threshold``
+    metres once moved; ``start`` back unchanged when no pair is that close."""
+    import open3d as o3d
+
+    def cloud(xyz: np.ndarray):
+        return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(xyz, np.float64).reshape(-1, 3)))
+
+    result = o3d.pipelines.registration.registration_icp(
+        cloud(points), cloud(gt_points), threshold, start.matrix(),
+        o3d.pipelines.registration.TransformationEstimationPointToPoint(with_scaling=True),
+        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=iterations),
+    )  # fmt: skip
+    return start if result.fitness == 0 else Similarity.from_matrix(np.asarray(result.transformation))
+
+
+def align_reconstruction(
+    points: np.ndarray,
+    gt_points: np.ndarray,
+    centres: np.ndarray,
+    gt_centres: np.ndarray,
+    *,
+    icp_threshold: float,
+) -> Similarity:
+    """The paper's protocol for Table 4: the Sim(3) of the predicted camera centres (N, 3) onto the true
+    ones by Umeyama, then ICP of the predicted points onto the ground-truth points from there."""
+    return icp_refine(points, gt_points, umeyama(centres, gt_centres), threshold=icp_threshold)
 
 
 # --- export -----------------------------------------------------------------------------------

@@ -148,3 +148,58 @@ def test_save_point_cloud_ply_and_glb(tmp_path):
     np.testing.assert_allclose(glb.vertices, points[:2] * [1, -1, -1], atol=1e-6)  # glTF is y up
     with pytest.raises(ValueError, match="xyz"):
         geometry.save_point_cloud(tmp_path / "c.xyz", points)
+
+
+def _random_similarity(rng) -> geometry.Similarity:
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    q *= np.sign(np.linalg.det(q))  # a rotation, not a reflection
+    return geometry.Similarity(float(rng.uniform(0.3, 3.0)), q, rng.normal(size=3))
+
+
+def test_umeyama_recovers_a_similarity_from_camera_centres():
+    rng = np.random.default_rng(3)
+    truth = _random_similarity(rng)
+    centres = rng.normal(size=(6, 3))
+    found = geometry.umeyama(centres, truth.apply(centres))
+    assert found.scale == pytest.approx(truth.scale, rel=1e-9)
+    assert np.allclose(found.rotation, truth.rotation, atol=1e-9)
+    assert np.allclose(found.translation, truth.translation, atol=1e-9)
+    mirrored = centres * np.array([1.0, 1.0, -1.0])  # no rotation maps these: the fit stays a rotation
+    assert np.linalg.det(geometry.umeyama(centres, mirrored).rotation) == pytest.approx(1.0)
+    assert np.allclose(geometry.Similarity.from_matrix(truth.matrix()).apply(centres), truth.apply(centres))
+    with pytest.raises(ValueError, match="matching points"):
+        geometry.umeyama(centres[:2], centres[:2])
+
+
+def _scene_points(rng, n: int) -> np.ndarray:
+    """Random samples of a ball on a table beside a box's top: a surface ICP can lock onto."""
+    d = rng.normal(size=(n, 3))
+    ball = np.array([0.0, 0.0, 0.8]) + 0.1 * d / np.linalg.norm(d, axis=1, keepdims=True)
+    table = np.column_stack([rng.uniform(-0.3, 0.3, n), np.full(n, 0.1), rng.uniform(0.5, 1.1, n)])
+    box = np.column_stack([rng.uniform(0.15, 0.25, n), rng.uniform(-0.1, 0.1, n), np.full(n, 0.7)])
+    return np.concatenate([ball, table, box])
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1, 1))))
+
+
+def test_icp_finishes_what_the_camera_centres_start():
+    """A reconstruction in its own frame, sampled apart from the truth: camera centres 1 cm off put it
+    near the truth, ICP brings it to the sampling's own Chamfer floor."""
+    from ghost.metrics import reconstruction_metrics
+
+    rng = np.random.default_rng(4)
+    gt = _scene_points(rng, 3000)
+    gt_centres = np.array([[-0.4, -0.3, 0.0], [0.4, -0.3, 0.0], [0.0, 0.4, 0.1], [0.0, 0.0, -0.2]])
+    frame = _random_similarity(rng)
+    points = frame.apply(_scene_points(rng, 3000))
+    centres = frame.apply(gt_centres + rng.normal(scale=0.01, size=gt_centres.shape))
+    truth = geometry.umeyama(frame.apply(gt), gt)  # the exact way back
+    coarse = geometry.umeyama(centres, gt_centres)
+    fine = geometry.align_reconstruction(points, gt, centres, gt_centres, icp_threshold=0.03)
+    floor = reconstruction_metrics(_scene_points(rng, 3000), gt)["cd"]  # two samplings, perfectly aligned
+    cd_coarse, cd_fine = (reconstruction_metrics(s.apply(points), gt)["cd"] for s in (coarse, fine))
+    assert cd_fine < 1.05 * floor < 0.5 * cd_coarse
+    assert _angle_deg(fine.rotation, truth.rotation) < min(0.5, _angle_deg(coarse.rotation, truth.rotation))
+    assert fine.scale == pytest.approx(truth.scale, rel=0.01)
