@@ -93,7 +93,8 @@ def _cell(value: Any) -> Any:
     return "" if isinstance(value, float) and math.isnan(value) else value
 
 
-def _csv_text(lines: Sequence[dict[str, Any]], columns: Sequence[str], *, header: bool) -> str:
+def csv_text(lines: Sequence[dict[str, Any]], columns: Sequence[str], *, header: bool = True) -> str:
+    """CSV lines of ``columns`` (others ignored), NaN as an empty cell; every file of a run is written so."""
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=list(columns), extrasaction="ignore", lineterminator="\n")
     if header:
@@ -111,7 +112,7 @@ class FrameLog:
         for name, columns in ((FRAMES_FILE, FRAME_COLUMNS), (STAGES_FILE, STAGE_COLUMNS)):
             fd = os.open(out / name, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
             if os.fstat(fd).st_size == 0:
-                self._write(fd, _csv_text([], columns, header=True))
+                self._write(fd, csv_text([], columns, header=True))
             self.files[name] = (fd, columns)
 
     @staticmethod
@@ -135,7 +136,7 @@ class FrameLog:
 
     def _append(self, name: str, lines: list[dict[str, Any]]) -> None:
         fd, columns = self.files[name]
-        self._write(fd, _csv_text(lines, columns, header=False))
+        self._write(fd, csv_text(lines, columns, header=False))
 
     def close(self) -> None:
         for fd, _ in self.files.values():
@@ -215,7 +216,6 @@ def rewrite_sorted(out: Path, frames: list[dict[str, Any]], stages: list[dict[st
     """frames.csv and stages.csv, in dataset order (a merge's, or a resumed run's tidy copy)."""
     frames = sorted(frames, key=lambda line: line["index"])
     stages = sorted(stages, key=lambda line: line["index"])
-    (out / FRAMES_FILE).write_text(_csv_text(frames, FRAME_COLUMNS, header=True))
-    (out / STAGES_FILE).write_text(_csv_text(stages, STAGE_COLUMNS, header=True))
-    if not stages:
-        (out / STAGES_FILE).unlink()
+    (out / FRAMES_FILE).write_text(csv_text(frames, FRAME_COLUMNS))
+    if stages:  # else GHOST did not run, and a run writes no stages.csv (``finish``)
+        (out / STAGES_FILE).write_text(csv_text(stages, STAGE_COLUMNS))

@@ -25,7 +25,6 @@ stages.json, computed from the two CSV files. ``shard=(i, n)`` scores every n-th
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import math
 import sys
@@ -47,6 +46,7 @@ from ghost.eval_files import (
     STAGES_FILE,
     FrameLog,
     RunInfo,
+    csv_text,
     done_frames,
     read_lines,
     read_run_info,
@@ -365,20 +365,12 @@ def write_json(path: Path, value: Any) -> None:
     path.write_text(strict_json(value, indent=2) + "\n")
 
 
-def write_csv(path: Path, lines: list[dict[str, Any]], columns: Sequence[str]) -> None:
-    with path.open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(columns), extrasaction="ignore")
-        writer.writeheader()
-        for line in lines:
-            writer.writerow({k: ("" if isinstance(v, float) and math.isnan(v) else v) for k, v in line.items()})
-
-
 def write_summary(out: Path, summary: dict[str, dict[str, float]], model: str, notes: Sequence[str]) -> None:
     """summary.json, summary.md and summary.csv."""
     write_json(out / "summary.json", summary)
     (out / "summary.md").write_text(markdown_table(summary, model, notes))
     summary_lines = [{"row": row, **values} for row, values in summary.items()]
-    write_csv(out / "summary.csv", summary_lines, ("row", *METRIC_COLUMNS))
+    (out / "summary.csv").write_text(csv_text(summary_lines, ("row", *METRIC_COLUMNS)))
 
 
 def markdown_table(summary: dict[str, dict[str, float]], model: str, notes: Sequence[str] = ()) -> str:

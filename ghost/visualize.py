@@ -13,6 +13,7 @@ import numpy as np
 from ghost.layers import GhostLayers
 
 FIG1_CAPTIONS = ("RGB", "Mask", "Alpha", "Foreground x Alpha", "Normals", "Confidence", "Textured", "Composite")
+LAYER_STEMS = ("rgb", "mask", "alpha", "foreground", "normal", "confidence", "textured", "composite")  # the same order
 
 
 def to_uint8(image: np.ndarray) -> np.ndarray:
@@ -101,6 +102,25 @@ def difference(before: np.ndarray, after: np.ndarray) -> np.ndarray:
     return colormap(distance, vmin=0.0, vmax=1.0, cmap=cv2.COLORMAP_INFERNO)
 
 
+def outlined_layer_images(layers: GhostLayers) -> dict[str, np.ndarray]:
+    """``layer_images`` with the object mask outlined on the photo and on the composite, as the app and
+    its figure show them (where a reader compares the repainted region with the input)."""
+    pictures = layer_images(layers)
+    for key in ("rgb", "composite"):
+        pictures[key] = outline(pictures[key], layers.mask)
+    return pictures
+
+
+def layer_captions(layers: GhostLayers) -> dict[str, str]:
+    """The Fig. 1 caption of each ``layer_images`` key, marked where a stage was replaced or skipped."""
+    captions = dict(zip(LAYER_STEMS, FIG1_CAPTIONS, strict=True))
+    for stage, how in layers.overrides.items():
+        key = {"transdino": "mask", "transdecomp": "alpha", "dafnet": "normal"}.get(stage)
+        if key is not None:
+            captions[key] += f" ({how})"
+    return captions
+
+
 def caption(image: np.ndarray, text: str, *, band: int = 28) -> np.ndarray:
     """Put ``text`` in a white band under ``image``."""
     h, w = image.shape[:2]
@@ -138,13 +158,8 @@ def stack_rows(rows: Sequence[np.ndarray], *, gap: int = 8) -> np.ndarray:
 
 def figure_strip(layers: GhostLayers, *, height: int = 192) -> np.ndarray:
     """The paper's Fig. 1 top row (plus the composite), captioned; marked when the weights are untrained."""
-    panels = layer_images(layers)
-    captions = list(FIG1_CAPTIONS)
-    for stage, how in layers.overrides.items():
-        index = {"transdino": 1, "transdecomp": 2, "dafnet": 4}.get(stage)
-        if index is not None:
-            captions[index] += f" ({how})"
-    figure = strip(list(panels.values()), captions, height=height)
+    panels, captions = layer_images(layers), layer_captions(layers)
+    figure = strip(list(panels.values()), [captions[key] for key in panels], height=height)
     if not layers.trained:
         figure = caption(figure, "UNTRAINED WEIGHTS: random initialisation, outputs are meaningless", band=32)
     return figure

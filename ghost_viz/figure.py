@@ -21,7 +21,7 @@ from matplotlib import colormaps
 from matplotlib.colors import Colormap
 from matplotlib.figure import Figure
 
-from ghost.visualize import FIG1_CAPTIONS, OUTLINE_COLOUR, layer_images, outline
+from ghost.visualize import OUTLINE_COLOUR, layer_captions, outlined_layer_images
 from ghost_viz.panels import MAX_DPI, METRIC_ROWS, TITLES, depth_maps
 from ghost_viz.state import CLOUD_TITLES, RunResult
 
@@ -60,15 +60,7 @@ def _picture(ax, image: np.ndarray, title: str, *, fontsize: float = 9) -> None:
 
 
 def _layers_row(sub, result: RunResult, width_px: int) -> None:
-    layers = result.layers
-    pictures = layer_images(layers)
-    for key in ("rgb", "composite"):
-        pictures[key] = outline(pictures[key], layers.mask)
-    captions = dict(zip(pictures, FIG1_CAPTIONS, strict=True))
-    for stage, how in layers.overrides.items():
-        key = {"transdino": "mask", "transdecomp": "alpha", "dafnet": "normal"}.get(stage)
-        if key is not None:
-            captions[key] += f" ({how})"
+    pictures, captions = outlined_layer_images(result.layers), layer_captions(result.layers)
     axes = sub.subplots(1, len(pictures))
     for ax, (key, image) in zip(axes, pictures.items()):
         _picture(ax, _shrink(image, width_px), captions[key])

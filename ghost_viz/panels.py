@@ -15,12 +15,12 @@ import cv2
 import numpy as np
 import viser
 
-from ghost.visualize import FIG1_CAPTIONS, colormap, difference, layer_images, outline
+from ghost.visualize import FIG1_CAPTIONS, LAYER_STEMS, colormap, difference, outlined_layer_images
 from ghost_viz.scene import MAX_CLOUD_POINTS
 from ghost_viz.state import ALIGN_CHOICES, CLOUD_TITLES, CLOUDS, RunResult, ViewSettings
 
 GUI_IMAGE_WIDTH = 640  # the Layers grid's pictures: small in the grid, sharp when one is enlarged
-LAYER_KEYS = ("rgb", "mask", "alpha", "foreground", "normal", "confidence", "textured", "composite", "difference")
+LAYER_KEYS = (*LAYER_STEMS, "difference")
 DEPTH_KEYS = ("depth_raw", "depth_ghost", "depth_gt", "error_raw", "error_ghost")
 TITLES = dict(zip(LAYER_KEYS, (*FIG1_CAPTIONS, "|Composite - RGB|"), strict=True)) | {
     "depth_raw": "Depth: raw photo", "depth_ghost": "Depth: GHOST image",
@@ -294,9 +294,7 @@ def depth_pictures(result: RunResult) -> tuple[dict[str, np.ndarray], str]:
 def gui_pictures(result: RunResult) -> tuple[dict[str, np.ndarray], str]:
     """Every picture of the Layers grid (the mask outlined on the photo and the composite) and the scales' text."""
     layers = result.layers
-    pictures = dict(layer_images(layers))
-    for key in ("rgb", "composite"):
-        pictures[key] = outline(pictures[key], layers.mask)
+    pictures = outlined_layer_images(layers)
     pictures["difference"] = difference(layers.rgb, layers.composite)
     depth, text = depth_pictures(result)
     pictures.update(depth)

@@ -217,7 +217,10 @@ def test_clouds_are_capped_styled_and_drawn(truth_result):
 
 
 def test_the_figure_is_a_paper_figure_at_any_dpi_and_as_a_pdf(truth_result):
+    from ghost.visualize import LAYER_STEMS, layer_captions, layer_images
     from ghost_viz.figure import CloudRender, build_figure, figure_bytes
+
+    assert tuple(layer_images(truth_result.layers)) == tuple(layer_captions(truth_result.layers)) == LAYER_STEMS
 
     view = np.full((48, 64, 3), 255, np.uint8)
     view[8:40, 8:56] = (40, 90, 200)
