@@ -15,7 +15,9 @@ Synthetic (e.g. ``synthetic-val/<object>``), one folder per kind:
     json-files/NNNNNNNNN-masks.json (camera.field_of_view.{x,y}_axis_rads).
 
 Normals are converted from ClearGrasp's frame to OpenCV's in ``read_cleargrasp_normals``.
-Every file the layout names is required: a missing one raises FileNotFoundError with its path.
+Every file the layout names is required: a missing one raises FileNotFoundError with its path. The one
+exception is a synthetic split without a ``camera-normals`` folder at all (a sequence shipped without
+its normals, ``ghost.data.sequence``): its frames have no normals.
 """
 
 from __future__ import annotations
@@ -84,7 +86,11 @@ class ClearGraspSynthetic(FrameDataset):
             rgb=rgb,
             mask=read_mask(self.root / "segmentation-masks" / f"{name}-segmentation-mask.png"),
             depth=read_depth(self.root / "depth-imgs-rectified" / f"{name}-depth-rectified.exr"),
-            normals=read_cleargrasp_normals(self.root / "camera-normals" / f"{name}-cameraNormals.exr"),
+            normals=(
+                read_cleargrasp_normals(self.root / "camera-normals" / f"{name}-cameraNormals.exr")
+                if (self.root / "camera-normals").is_dir()
+                else None
+            ),
             K=intrinsics_from_json(self.root / "json-files" / f"{name}-masks.json", rgb.shape[:2]),
         )
 
