@@ -286,10 +286,20 @@ def umeyama(source: np.ndarray, target: np.ndarray, *, with_scale: bool = True) 
 
 
 def icp_refine(
-    points: np.ndarray, gt_points: np.ndarray, start: Similarity, *, threshold: float, iterations: int = 50
+    points: np.ndarray,
+    gt_points: np.ndarray,
+    start: Similarity,
+    *,
+    threshold: float,
+    iterations: int = 50,
+    with_scale: bool = False,
 ) -> Similarity:
-    """``start`` refined by point-to-point ICP with scale (open3d), pairing points closer than ``threshold``
-    metres once moved; ``start`` back unchanged when no pair is that close."""
+    """``start`` refined by point-to-point ICP (open3d), pairing points closer than ``threshold`` metres
+    once moved; ``start`` back unchanged when no pair is that close.
+
+    ``with_scale`` lets ICP change the scale too. Off by default: then the scale stays the one ``start``
+    took from the camera centres, and ICP cannot trade it against the reconstruction's own errors.
+    """
     import open3d as o3d
 
     def cloud(xyz: np.ndarray):
@@ -297,7 +307,7 @@ def icp_refine(
 
     result = o3d.pipelines.registration.registration_icp(
         cloud(points), cloud(gt_points), threshold, start.matrix(),
-        o3d.pipelines.registration.TransformationEstimationPointToPoint(with_scaling=True),
+        o3d.pipelines.registration.TransformationEstimationPointToPoint(with_scaling=with_scale),
         o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=iterations),
     )  # fmt: skip
     return start if result.fitness == 0 else Similarity.from_matrix(np.asarray(result.transformation))
@@ -310,10 +320,13 @@ def align_reconstruction(
     gt_centres: np.ndarray,
     *,
     icp_threshold: float,
+    icp_scale: bool = False,
 ) -> Similarity:
     """The paper's protocol for Table 4: the Sim(3) of the predicted camera centres (N, 3) onto the true
-    ones by Umeyama, then ICP of the predicted points onto the ground-truth points from there."""
-    return icp_refine(points, gt_points, umeyama(centres, gt_centres), threshold=icp_threshold)
+    ones by Umeyama, then ICP of the predicted points onto the ground-truth points from there. The
+    scale is the camera centres' unless ``icp_scale`` (see ``icp_refine``)."""
+    start = umeyama(centres, gt_centres)
+    return icp_refine(points, gt_points, start, threshold=icp_threshold, with_scale=icp_scale)
 
 
 # --- export -----------------------------------------------------------------------------------

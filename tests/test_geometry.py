@@ -197,9 +197,12 @@ def test_icp_finishes_what_the_camera_centres_start():
     centres = frame.apply(gt_centres + rng.normal(scale=0.01, size=gt_centres.shape))
     truth = geometry.umeyama(frame.apply(gt), gt)  # the exact way back
     coarse = geometry.umeyama(centres, gt_centres)
-    fine = geometry.align_reconstruction(points, gt, centres, gt_centres, icp_threshold=0.03)
+    fine = geometry.align_reconstruction(points, gt, centres, gt_centres, icp_threshold=0.03, icp_scale=True)
     floor = reconstruction_metrics(_scene_points(rng, 3000), gt)["cd"]  # two samplings, perfectly aligned
     cd_coarse, cd_fine = (reconstruction_metrics(s.apply(points), gt)["cd"] for s in (coarse, fine))
     assert cd_fine < 1.05 * floor < 0.5 * cd_coarse
     assert _angle_deg(fine.rotation, truth.rotation) < min(0.5, _angle_deg(coarse.rotation, truth.rotation))
     assert fine.scale == pytest.approx(truth.scale, rel=0.01)
+    rigid = geometry.align_reconstruction(points, gt, centres, gt_centres, icp_threshold=0.03)
+    assert rigid.scale == pytest.approx(coarse.scale, rel=1e-9)  # the default keeps the cameras' scale
+    assert reconstruction_metrics(rigid.apply(points), gt)["cd"] < 0.5 * cd_coarse

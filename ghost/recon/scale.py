@@ -1,0 +1,109 @@
+"""Each view's depth scale from the known poses: a photometric sweep over one factor per view.
+
+A monocular metric depth model gets each view's scale wrong, and differently for each view (mono-lite
+on rendered sequences: from 0.7 to 1.35 of the truth within one scene). Fused at the true poses, such
+views disagree by centimetres and the TSDF cancels their surfaces. The poses fix it. Scaling view i's
+depth by a factor f moves its points along their rays. Only near the true f do the points land, in the
+neighbouring views, on pixels of the same colour, because the poses' baselines are metric. So for every
+factor on a log grid, the sweep projects view i's points into its neighbours and scores the mean
+truncated colour difference; the best factor, refined by a parabola, is the view's scale.
+
+This is plane-sweep stereo with one unknown per view instead of one per pixel, so it needs no feature
+matches and works on the weak texture of small views. Glass breaks photometric consistency, but it is
+a small part of a view, and the truncation caps what each of its pixels costs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from ghost import geometry
+from ghost.data.sequence import camera_to_world
+
+
+@dataclass(frozen=True)
+class ScaleSweep:
+    """The sweep's settings.
+
+    low, high, steps: the factors tried, log-spaced (0.5 to 2 in 71 steps: 2 % apart).
+    neighbours: the views on each side, in sequence order, that view i is compared with.
+    stride: every stride-th pixel of view i takes part (the cost is a mean; 2 keeps it fast).
+    truncation: a pixel's colour difference (mean over RGB, 0-1 scale) counts at most this much; a
+        point that leaves a neighbour's view counts this much too, so that no factor wins by pushing
+        points out of sight.
+    blur: the Gaussian (pixels) both images get first, so that the cost varies smoothly with f.
+    """
+
+    low: float = 0.5
+    high: float = 2.0
+    steps: int = 71
+    neighbours: int = 2
+    stride: int = 2
+    truncation: float = 0.1
+    blur: float = 1.0
+
+    @property
+    def factors(self) -> np.ndarray:
+        return np.exp(np.linspace(np.log(self.low), np.log(self.high), self.steps))
+
+
+def sweep_scales(
+    views: Sequence[np.ndarray],
+    depths: Sequence[np.ndarray],
+    K: np.ndarray,
+    poses: np.ndarray,
+    sweep: ScaleSweep | None = None,
+) -> np.ndarray:
+    """(N,) the factor that makes each view's depth agree, in colour, with its neighbours at ``poses``."""
+    import cv2
+
+    sweep = sweep or ScaleSweep()
+    images = [cv2.GaussianBlur(np.asarray(v, np.float32), (0, 0), sweep.blur) for v in views]
+    factors = sweep.factors
+    out = np.ones(len(views))
+    for i, depth in enumerate(depths):
+        points = geometry.backproject(depth, K[i])[:: sweep.stride, :: sweep.stride].reshape(-1, 3)
+        colours = images[i][:: sweep.stride, :: sweep.stride].reshape(-1, 3)
+        seen = points[:, 2] > 0
+        points, colours = points[seen].astype(np.float64), colours[seen]
+        others = [j for j in range(i - sweep.neighbours, i + sweep.neighbours + 1) if j != i and 0 <= j < len(views)]
+        if len(points) == 0 or not others:
+            continue
+        costs = np.array(
+            [_cost(camera_to_world(f * points, poses[i]), colours, others, images, K, poses, sweep) for f in factors]
+        )
+        out[i] = _refined_minimum(np.array(costs), factors)
+    return out
+
+
+def _cost(world, colours, others, images, K, poses, sweep: ScaleSweep) -> float:
+    """Mean truncated colour difference of points ``world`` of colour ``colours`` in the views ``others``."""
+    import cv2
+
+    total, count = 0.0, 0
+    for j in others:
+        h, w = images[j].shape[:2]
+        camera = world @ poses[j][:3, :3].T + poses[j][:3, 3]
+        uv, z = geometry.project(camera, K[j])
+        inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1)
+        maps = uv[inside].astype(np.float32)
+        sampled = cv2.remap(images[j], maps[:, :1], maps[:, 1:], cv2.INTER_LINEAR).reshape(-1, 3)
+        difference = np.minimum(np.abs(sampled - colours[inside]).mean(axis=1), sweep.truncation)
+        total += float(difference.sum()) + sweep.truncation * float(np.count_nonzero(~inside))
+        count += len(world)
+    return total / max(count, 1)
+
+
+def _refined_minimum(costs: np.ndarray, factors: np.ndarray) -> float:
+    """The factor at the parabola's vertex through the lowest cost and its two neighbours (log scale)."""
+    k = int(np.argmin(costs))
+    offset = 0.0
+    if 0 < k < len(costs) - 1:
+        a, b, c = costs[k - 1 : k + 2]
+        curvature = a - 2 * b + c
+        offset = 0.5 * (a - c) / curvature if curvature > 0 else 0.0
+    logs = np.log(factors)
+    return float(np.exp(logs[k] + offset * (logs[1] - logs[0])))
