@@ -56,19 +56,24 @@ def find_weights(
     model: str,
     names: tuple[str, ...],
     get: str,
+    flag: str = WEIGHTS_FLAG,
+    kind: str = "depth model",
 ) -> Path:
     """The weights file or folder the user gave, checked before any package is imported.
 
     Args:
-        path: what ``--depth-weights`` said; a file, or a folder holding one of ``names``.
+        path: what ``--depth-weights`` (or ``flag``) said; a file, or a folder holding one of ``names``.
         names: file or folder names accepted inside a folder, in order of preference; a name ending
             in "/" means the folder itself is the weights (e.g. "config.json/" for Hugging Face
             folders, returned as the folder).
         get: where to download them, for the message.
+        flag: the flag that passes the weights, for the message ("--recon-weights PATH" for the
+            reconstruction models of ``ghost.recon``).
+        kind: what the model is, for the message ("depth model", "reconstruction model").
     """
-    hint = f"pass {WEIGHTS_FLAG} (a local file or folder; nothing is downloaded). Get the weights from {get}"
+    hint = f"pass {flag} (a local file or folder; nothing is downloaded). Get the weights from {get}"
     if path is None or str(path) == "":
-        raise MissingWeightsError(f"the {model} depth model needs its weights: {hint}")
+        raise MissingWeightsError(f"the {model} {kind} needs its weights: {hint}")
     path = Path(path).expanduser()
     if not path.exists():
         raise MissingWeightsError(f"no {model} weights at {path}: {hint}")

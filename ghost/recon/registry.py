@@ -17,6 +17,10 @@ Factory = Callable[..., ReconstructionModel]
 # "tsdf[:DEPTH]" fuses a metric depth model's views (default mono-lite: the embedded default).
 _REGISTRY: dict[str, Factory | str] = {
     "tsdf": "ghost.recon.fusion:DepthFusion",
+    "vggt": "ghost.recon.vggt:VGGTReconstruction",
+    "da3": "ghost.recon.da3:DA3Reconstruction",
+    "pi3": "ghost.recon.pi3:Pi3Reconstruction",
+    "mapanything": "ghost.recon.mapanything:MapAnythingReconstruction",
 }
 
 
