@@ -244,6 +244,66 @@ def _use_local_gpu() -> None:
         torch.cuda.set_device(int(os.environ["LOCAL_RANK"]) % torch.cuda.device_count())
 
 
+def add_recon_model_arguments(parser: argparse.ArgumentParser) -> None:
+    """The reconstruction-model flags of ``ghost eval-recon`` and ``ghost-viz``."""
+    parser.add_argument("--recon", default="tsdf",
+                        help="reconstruction model spec: tsdf (the --depth model per view, fused; default), "
+                             "vggt, da3, pi3, mapanything")  # fmt: skip
+    parser.add_argument("--recon-weights", type=Path, help="local weights file or folder for the reconstruction model")
+    parser.add_argument("--recon-option", action="append", metavar="KEY=VALUE",
+                        help="extra reconstruction adapter option, repeatable (e.g. device=cuda)")  # fmt: skip
+
+
+def recon_model_from_arguments(args: argparse.Namespace):
+    """The ReconstructionModel the flags name; ``tsdf`` fuses the ``--depth`` model's depth."""
+    from ghost.downstream.common import parse_depth_options
+    from ghost.recon import get_recon_model
+
+    options = parse_depth_options(getattr(args, "recon_option", None))
+    if getattr(args, "recon_weights", None):
+        options["weights"] = args.recon_weights
+    if args.recon == "tsdf":
+        from ghost.downstream import get_depth_model
+
+        if "weights" in options:
+            raise ValueError("tsdf has no weights of its own; give the depth model's with --depth-weights")
+        return get_recon_model("tsdf", depth=get_depth_model(args.depth, **depth_model_options(args)), **options)
+    return get_recon_model(args.recon, **options)
+
+
+def add_eval_recon_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of ``ghost eval-recon``."""
+    parser.add_argument("--data", type=Path, required=True, help="a sequence folder, or a folder of them")
+    add_recon_model_arguments(parser)
+    add_depth_model_arguments(parser)
+    parser.add_argument("--weights", type=Path, help="GHOST weights directory (default: the embedded GHOST-lite)")
+    parser.add_argument("--threshold", type=float, default=0.01, help="F-score distance in metres (default 0.01)")
+    parser.add_argument("--icp-threshold", type=float, default=0.02,
+                        help="ICP pairs points within this many metres once aligned (default 0.02)")  # fmt: skip
+    parser.add_argument("--limit", type=int, help="score only the first N sequences")
+    parser.add_argument("--out", type=Path, required=True, help="output folder: summary.*, sequences.csv, figure.png")
+
+
+def run_eval_recon_command(args: argparse.Namespace) -> int:
+    """Run ``ghost eval-recon``; print the tables; 0 on success, 2 on a setup error."""
+    from ghost.checkpoint import default_weights_dir
+    from ghost.pipeline import GhostPipeline
+    from ghost.recon.evaluate import evaluate_reconstruction
+
+    try:
+        model = recon_model_from_arguments(args)
+        pipeline = GhostPipeline.from_pretrained(args.weights if args.weights is not None else default_weights_dir())
+        summary = evaluate_reconstruction(
+            args.data, model, pipeline, args.out,
+            threshold=args.threshold, icp_threshold=args.icp_threshold, limit=args.limit,
+        )  # fmt: skip
+    except (FileNotFoundError, ValueError) as error:
+        print(f"ghost eval-recon: {error}", file=sys.stderr)
+        return 2
+    print((Path(args.out) / "summary.md").read_text())
+    return 0 if summary else 1
+
+
 def add_compare_arguments(parser: argparse.ArgumentParser) -> None:
     """The flags of ``ghost compare``."""
     from ghost.compare import DEFAULT_METRICS
@@ -383,6 +443,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_eval_arguments(evaluate)
     evaluate.set_defaults(handler=run_eval_command)
+
+    eval_recon = commands.add_parser(
+        "eval-recon", help="score raw vs GHOST multi-view reconstructions against ground truth (Table 4)"
+    )
+    add_eval_recon_arguments(eval_recon)
+    eval_recon.set_defaults(handler=run_eval_recon_command)
 
     compare = commands.add_parser("compare", help="pair two `ghost eval` outputs frame by frame (mean difference ± SE)")
     add_compare_arguments(compare)
