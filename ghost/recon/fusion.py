@@ -165,11 +165,11 @@ def fuse(
         colour = o3d.t.geometry.Image(np.ascontiguousarray(view, dtype=np.float32))
         intrinsic, extrinsic = o3d.core.Tensor(open3d_intrinsics(k)), o3d.core.Tensor(pose)
         blocks = grid.compute_unique_block_coordinates(
-            depth, intrinsic, extrinsic, 1.0, far, trunc_voxel_multiplier=settings.truncation
+            depth, intrinsic, extrinsic, 1.0, far, trunc_voxel_multiplier=float(settings.truncation)
         )
         grid.integrate(blocks, depth, colour, intrinsic, intrinsic, extrinsic, 1.0, far,
-                       trunc_voxel_multiplier=settings.truncation)  # fmt: skip
-    mesh = grid.extract_triangle_mesh(weight_threshold=settings.min_weight)
+                       trunc_voxel_multiplier=float(settings.truncation))  # fmt: skip
+    mesh = grid.extract_triangle_mesh(weight_threshold=float(settings.min_weight))
     faces = mesh.triangle.indices.numpy() if "indices" in mesh.triangle else np.zeros((0, 3), np.int64)
     if len(faces) == 0:
         raise ValueError("TSDF fusion found no surface: the views' depths do not overlap at these poses")
