@@ -5,8 +5,9 @@ on rendered sequences: from 0.7 to 1.35 of the truth within one scene). Fused at
 views disagree by centimetres and the TSDF cancels their surfaces. The poses fix it. Scaling view i's
 depth by a factor f moves its points along their rays. Only near the true f do the points land, in the
 neighbouring views, on pixels of the same colour, because the poses' baselines are metric. So for every
-factor on a log grid, the sweep projects view i's points into its neighbours and scores the mean
-truncated colour difference; the best factor, refined by a parabola, is the view's scale.
+factor on a coarse log grid, the sweep projects view i's points into its neighbours and scores the
+mean truncated colour difference; a fine grid around the best factor, refined by a parabola, gives
+the view's scale.
 
 This is plane-sweep stereo with one unknown per view instead of one per pixel, so it needs no feature
 matches and works on the weak texture of small views. Glass breaks photometric consistency, but it is
@@ -28,9 +29,10 @@ from ghost.data.sequence import camera_to_world
 class ScaleSweep:
     """The sweep's settings.
 
-    low, high, steps: the factors tried, log-spaced (0.5 to 2 in 71 steps: 2 % apart).
+    low, high, steps: the coarse grid of factors, log-spaced (0.5 to 2 in 19 steps: 8 % apart).
+    fine_steps: the fine grid across the best coarse factor's two neighbours (9 steps: 2 % apart).
     neighbours: the views on each side, in sequence order, that view i is compared with.
-    stride: every stride-th pixel of view i takes part (the cost is a mean; 2 keeps it fast).
+    stride: every stride-th pixel of view i takes part (the cost is a mean over thousands of pixels).
     truncation: a pixel's colour difference (mean over RGB, 0-1 scale) counts at most this much; a
         point that leaves a neighbour's view counts this much too, so that no factor wins by pushing
         points out of sight.
@@ -39,15 +41,22 @@ class ScaleSweep:
 
     low: float = 0.5
     high: float = 2.0
-    steps: int = 71
+    steps: int = 19
+    fine_steps: int = 9
     neighbours: int = 2
-    stride: int = 2
+    stride: int = 3
     truncation: float = 0.1
     blur: float = 1.0
 
     @property
     def factors(self) -> np.ndarray:
         return np.exp(np.linspace(np.log(self.low), np.log(self.high), self.steps))
+
+    def fine_factors(self, best: int) -> np.ndarray:
+        """The fine grid between the coarse factors either side of coarse factor ``best``."""
+        logs = np.log(self.factors)
+        low, high = logs[max(best - 1, 0)], logs[min(best + 1, self.steps - 1)]
+        return np.exp(np.linspace(low, high, self.fine_steps))
 
 
 def sweep_scales(
@@ -62,7 +71,6 @@ def sweep_scales(
 
     sweep = sweep or ScaleSweep()
     images = [cv2.GaussianBlur(np.asarray(v, np.float32), (0, 0), sweep.blur) for v in views]
-    factors = sweep.factors
     out = np.ones(len(views))
     for i, depth in enumerate(depths):
         points = geometry.backproject(depth, K[i])[:: sweep.stride, :: sweep.stride].reshape(-1, 3)
@@ -72,11 +80,19 @@ def sweep_scales(
         others = [j for j in range(i - sweep.neighbours, i + sweep.neighbours + 1) if j != i and 0 <= j < len(views)]
         if len(points) == 0 or not others:
             continue
-        costs = np.array(
-            [_cost(camera_to_world(f * points, poses[i]), colours, others, images, K, poses, sweep) for f in factors]
-        )
-        out[i] = _refined_minimum(np.array(costs), factors)
+
+        view = (points, colours, poses[i], others)
+        best = int(np.argmin(_costs(sweep.factors, view, images, K, poses, sweep)))
+        fine = sweep.fine_factors(best)
+        out[i] = _refined_minimum(_costs(fine, view, images, K, poses, sweep), fine)
     return out
+
+
+def _costs(factors: np.ndarray, view: tuple, images, K, poses, sweep: ScaleSweep) -> np.ndarray:
+    """The cost of each factor for one view: (its camera points, their colours, its pose, its neighbours)."""
+    points, colours, pose, others = view
+    worlds = (camera_to_world(f * points, pose) for f in factors)
+    return np.array([_cost(world, colours, others, images, K, poses, sweep) for world in worlds])
 
 
 def _cost(world, colours, others, images, K, poses, sweep: ScaleSweep) -> float:
