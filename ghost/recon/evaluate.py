@@ -178,9 +178,10 @@ def thin(points: np.ndarray, voxel: float) -> np.ndarray:
     if len(points) == 0 or voxel <= 0:
         return points
     cells = np.floor(points / voxel).astype(np.int64)
-    _, inverse, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
-    sums = np.zeros((len(counts), 3))
-    np.add.at(sums, inverse.reshape(-1), points)
+    cells -= cells.min(axis=0)
+    keys = np.ravel_multi_index(cells.T, tuple(cells.max(axis=0) + 1))  # one integer per voxel: a 1-D unique
+    _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    sums = np.stack([np.bincount(inverse, weights=points[:, k], minlength=len(counts)) for k in range(3)], axis=1)
     return sums / counts[:, None]
 
 
