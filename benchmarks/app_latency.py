@@ -13,8 +13,17 @@
 4. ``--screenshots DIR`` saves docs/app-*.png screenshots of a tab (the fitted 3D view, "Focus on glass",
    the layers grid and one layer enlarged, metrics, debug) and the figure its Export tab downloads
    (app-figure.png, scaled to 1,800 px across).
+5. ``--multiview`` measures the Multi-view tab instead: the bundled 12-view 256x192 sequence, once
+   picked ("Load sequence") and once uploaded photo by photo ("Add view"), from the click (the first
+   upload) to both reconstructions in the scene (the server's log: queued and flushed to the tab's
+   websocket), split by step. It runs twice: through a websocket client that draws nothing (the
+   server's own latency), then in headless Chromium, whose software WebGL redraws the scene
+   continuously and so takes about one of the two cores meanwhile. Then, in this process, where each
+   reconstruction's time goes (depth model, scale sweep, TSDF fusion, ray casting: a cProfile of
+   ``reconstruct``) and what scoring costs.
+   With ``--screenshots DIR`` it saves app-multiview.png.
 
-    python benchmarks/app_latency.py [--repeats 5] [--tabs 5] [--json PATH] [--screenshots docs]
+    python benchmarks/app_latency.py [--repeats 5] [--tabs 5] [--json PATH] [--screenshots docs] [--multiview]
 
 Models: the embedded default (assets/weights: GHOST-lite and mono-lite). Photos: ClearGrasp real frames
 (shared/data/cleargrasp-sample), which also give the ground truth shown in the screenshots.
@@ -51,6 +60,8 @@ SHARED = Path(os.environ.get("GHOST_SHARED_DATA", ROOT.parent / "shared" / "data
 CLEARGRASP = SHARED / "cleargrasp-sample"
 PHOTOS = [CLEARGRASP / "real-val" / "d435" / f"{n}-transparent-rgb-img.jpg" for n in ("000000080", "000000123")]
 SHOWN = re.compile(r"tab (\d+) showed run (\d+) \((\d+)x(\d+)\): (\{.*\})")
+MULTIVIEW = re.compile(r"tab (\d+) showed multi-view run (\d+) \((\d+) views, (\d+)x(\d+)\): (\{.*\})")
+SEQUENCE = ROOT / "assets" / "sequences" / "scene-000"
 MODELS = "embedded default (GHOST-lite + mono-lite)"  # the server runs with no weight flags
 BUDGETS = (80_000, 320_000)  # the default display budget, and every point of a cloud (the old behaviour)
 STAGE_ORDER = ("decode", "queue", "backbone", "transdino", "transdecomp", "dafnet", "geosemtransnet", "depth_raw",
@@ -95,10 +106,13 @@ def main() -> int:
     parser.add_argument("--json", type=Path, default=None, help="write the numbers here")
     parser.add_argument("--screenshots", type=Path, default=None, help="save app-*.png screenshots into this folder")
     parser.add_argument("--tabs", type=int, default=5, help="tabs opened at once for the browser-cost table")
+    parser.add_argument("--multiview", action="store_true", help="time the Multi-view tab instead (point 5)")
     args = parser.parse_args()
     if not Path(CHROMIUM).exists():
         print(f"{CHROMIUM} is missing: apt-get install -y chromium", file=sys.stderr)
         return 2
+    if args.multiview:
+        return multiview_benchmark(args)
     from playwright.sync_api import sync_playwright
 
     with tempfile.TemporaryDirectory(prefix="ghost-viz-bench-") as tmp:
@@ -258,6 +272,174 @@ def _screenshots(page, folder: Path) -> None:
         cv2.resize(figure, (width, round(figure.shape[0] * width / figure.shape[1])), interpolation=cv2.INTER_AREA),
     )
     page.get_by_role("tab", name="Input").click()
+
+
+def _multiview_runs(server: ServedApp) -> list[dict]:
+    return [{"views": int(m[3]), "timings": json.loads(m[6])} for m in MULTIVIEW.finditer(server.log())]
+
+
+def _multiview_once(server: ServedApp, load, reconstruct, label: str) -> dict:
+    """One reconstruction in an open tab: ``load()`` puts the views in (returns once the tab lists them),
+    ``reconstruct()`` presses the button. Returns the seconds to the views loaded and to both
+    reconstructions in the scene (the server's clock for the run, from the press), and the run's timings."""
+    runs = len(_multiview_runs(server))
+    start = time.time()
+    load()
+    loaded = time.time() - start
+    reconstruct()
+    deadline = time.time() + 900
+    while len(_multiview_runs(server)) <= runs:  # logged once the run (scoring included) is done
+        if time.time() > deadline or not server.alive() or "Cannot reconstruct" in server.log()[-2000:]:
+            raise RuntimeError(f"{label}: the run never finished:\n" + server.log()[-3000:])
+        time.sleep(0.2)
+    timings = _multiview_runs(server)[-1]["timings"]
+    return {"input": label, "loaded_s": loaded, "to_scene_s": loaded + timings["to_scene"], "timings": timings}
+
+
+def _wire_rows(server: ServedApp, photos: list[Path]) -> list[dict]:
+    """The uploads and the pick through a websocket client that draws nothing (``WireClient``)."""
+    tab = server.tab()
+
+    def shows(text: str, start: int):
+        return lambda: tab.wait_for(
+            lambda m: m.get("type") == "GuiUpdateMessage" and text in str(m.get("updates", {})),
+            timeout=600, start=start,
+        )  # fmt: skip
+
+    def upload() -> None:
+        button = tab.upload_button("Add view")
+        tab.click("Clear views")
+        for i, photo in enumerate(photos, start=1):
+            start = len(tab.messages)
+            tab.upload(button, photo.name, photo.read_bytes())
+            shows(f"{i} view{'s' if i > 1 else ''}, 256x192", start)()
+
+    def pick() -> None:
+        start = len(tab.messages)
+        tab.click("Load sequence")
+        shows("Sequence scene-000", start)()
+
+    try:
+        rows = [_multiview_once(server, upload, lambda: tab.click("Reconstruct"), "12 photos uploaded")]
+        rows.append(_multiview_once(server, pick, lambda: tab.click("Reconstruct"), "sequence picked"))
+    finally:
+        tab.close()
+    return rows
+
+
+def _browser_rows(server: ServedApp, photos: list[Path], screenshots: Path | None) -> list[dict]:
+    """The same in headless Chromium, through the real buttons."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_FLAGS)
+        page = browser.new_context(viewport={"width": 1400, "height": 900}).new_page()
+        page.set_default_timeout(600_000)
+        page.goto(server.url)
+        page.get_by_role("button", name="Upload photo").wait_for()
+        close_webgl_warning(page)
+        page.get_by_role("tab", name="Multi-view").click()
+
+        def upload() -> None:
+            page.get_by_role("button", name="Clear views").click()
+            page.get_by_text("No views loaded.").wait_for()
+            button = page.get_by_role("button", name="Add view")
+            for i, photo in enumerate(photos, start=1):
+                button.locator("xpath=preceding-sibling::input[@type='file']").set_input_files(str(photo))
+                page.get_by_text(f"{i} view{'s' if i > 1 else ''}, 256x192").wait_for()
+
+        def pick() -> None:
+            page.get_by_role("button", name="Load sequence").click()
+            page.get_by_text("Sequence scene-000").wait_for()
+
+        def reconstruct() -> None:
+            page.get_by_role("button", name="Reconstruct", exact=True).click()
+
+        # The uploads first: with three clouds and 36 textured frustums on screen, software WebGL slows
+        # the page (and so each upload) down several times.
+        rows = [_multiview_once(server, upload, reconstruct, "12 photos uploaded")]
+        rows.append(_multiview_once(server, pick, reconstruct, "sequence picked"))
+        if screenshots:
+            screenshots.mkdir(parents=True, exist_ok=True)
+            time.sleep(3)
+            page.screenshot(path=str(screenshots / "app-multiview.png"))
+        browser.close()
+    return rows
+
+
+def _recon_breakdown() -> dict[str, dict[str, float]]:
+    """Where a reconstruction's time goes, in this process: cProfile's cumulative seconds of the fusion's
+    steps while ``reconstruct`` runs on the bundled sequence's raw views and on GHOST's, then scoring."""
+    import cProfile
+    import pstats
+
+    from ghost.data.sequence import read_sequence
+    from ghost.recon.evaluate import REGIONS, score_reconstruction
+    from ghost.recon.fusion import DepthFusion
+    from ghost_viz.engine import Engine
+
+    engine = Engine.load(None, "mono-lite")
+    model = DepthFusion(engine.depth_model)
+    sequence = read_sequence(SEQUENCE)
+    rows = {"raw": [v.rgb for v in sequence.views]}
+    start = time.perf_counter()
+    rows["ghost"] = [engine.pipeline(v.rgb).composite for v in sequence.views]
+    ghost = time.perf_counter() - start
+    steps = {"_predict": "depth", "sweep_scales": "scale sweep", "fuse": "TSDF fusion", "raycast": "ray casting"}
+    truth = {region: sequence.world_points(region=region) for region in REGIONS}
+    out: dict[str, dict[str, float]] = {}
+    for row, views in rows.items():
+        profile = cProfile.Profile()
+        start = time.perf_counter()
+        profile.enable()
+        recon = model.reconstruct(views, K=sequence.K, poses=sequence.poses)
+        profile.disable()
+        total = time.perf_counter() - start
+        seen = {name[2]: cumulative for name, (_, _, _, cumulative, _) in pstats.Stats(profile).stats.items()}
+        out[row] = {label: seen.get(name, float("nan")) for name, label in steps.items()} | {"reconstruct": total}
+        start = time.perf_counter()
+        score_reconstruction(recon, sequence, truth)
+        out[row]["scoring"] = time.perf_counter() - start
+    out["GHOST, 12 views"] = {"pipeline": ghost}
+    return out
+
+
+def multiview_benchmark(args: argparse.Namespace) -> int:
+    """Point 5 of the module docstring: a websocket client (nothing drawn), then headless Chromium."""
+    photos = sorted((SEQUENCE / "rgb-imgs").glob("*.jpg"))
+    load = os.getloadavg()[0]
+    with tempfile.TemporaryDirectory(prefix="ghost-viz-bench-") as tmp:
+        server = serve(Path(tmp) / "multiview")
+        try:
+            rows = {"websocket client": _wire_rows(server, photos),
+                    "headless Chromium": _browser_rows(server, photos, args.screenshots)}  # fmt: skip
+        finally:
+            server.stop()
+    breakdown = _recon_breakdown()
+    print(f"models: {MODELS}; reconstruction: mono-lite+tsdf (the default); 12 views at 256x192; "
+          f"load average {load:.1f} at the start")  # fmt: skip
+    print("| client | input | input loaded | GHOST, 12 views | raw reconstruction | GHOST reconstruction | draw | "
+          "**both in the scene** | scoring + aligned draw | total |")  # fmt: skip
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for client, client_rows in rows.items():
+        for row in client_rows:
+            t = row["timings"]
+            ghost = sum(v for k, v in t.items() if k.startswith("ghost_"))
+            after = t.get("score", 0.0) + t.get("draw_aligned", 0.0)
+            cells = [client, row["input"], f"{row['loaded_s']:.1f}", f"{ghost:.1f}", f"{t['recon_raw']:.1f}",
+                     f"{t['recon_ghost']:.1f}", f"{t['draw']:.2f}", f"**{row['to_scene_s']:.1f}**", f"{after:.1f}",
+                     f"{row['loaded_s'] + t['total']:.1f}"]  # fmt: skip
+            print("| " + " | ".join(cells) + " |")
+    print("\nIn this process, the bundled sequence (seconds; cProfile's cumulative time of each step):")
+    labels = list(breakdown["raw"])
+    print("| views | " + " | ".join(labels) + " |\n|---|" + "---:|" * len(labels))
+    for row in ("raw", "ghost"):
+        print(f"| {row} | " + " | ".join(f"{breakdown[row].get(k, float('nan')):.2f}" for k in labels) + " |")
+    print(f"GHOST on the 12 views: {breakdown['GHOST, 12 views']['pipeline']:.2f} s")
+    if args.json:
+        report = {"load_average": load, "multiview": rows, "breakdown": breakdown}
+        args.json.write_text(json.dumps(report, indent=2) + "\n")
+    return 0
 
 
 if __name__ == "__main__":

@@ -24,11 +24,14 @@ import numpy as np
 import viser
 
 from ghost.checkpoint import CheckpointError
-from ghost.cli import add_depth_model_arguments, depth_model_options
+from ghost.cli import add_depth_model_arguments, add_recon_model_arguments, depth_model_options
 from ghost.data import Sample, open_dataset
 from ghost.downstream import available_depth_models
+from ghost.recon import ReconstructionModel, available_recon_models, get_recon_model
+from ghost.recon.fusion import DepthFusion
 from ghost_viz.engine import Engine
 from ghost_viz.inputs import fit_for_models
+from ghost_viz.multiview_data import sequence_folders
 from ghost_viz.origin import OriginPolicy, guard_handshakes
 from ghost_viz.rerun_log import MAX_RECORDING_BYTES, repair_recordings
 from ghost_viz.scene import MAX_CLOUD_POINTS, Cloud, build_clouds
@@ -94,14 +97,18 @@ class GhostVizApp:
         allow_origins: tuple[str, ...] = (),
         max_recording_bytes: int = MAX_RECORDING_BYTES,
         shown_points: int = ViewSettings.shown_points,
+        recon_model: ReconstructionModel | None = None,
     ) -> None:
         self.engine = engine
+        # The multi-view mode's model; by default TSDF fusion of the engine's own depth model (one copy).
+        self.recon_model = recon_model if recon_model is not None else DepthFusion(engine.depth_model)
         self.queue = ModelQueue()
         # Decoding an upload, or laying out a figure at 600 DPI, can take hundreds of MB: one at a time
         # bounds what concurrent tabs hold.
         self.decode_queue = ModelQueue(max_pending=8, name="ghost-viz-decode")
         self.dataset = open_dataset(data) if data else self._bundled_samples()
         self.frame_names: list[str] = list(self.dataset.names) if self.dataset is not None else []
+        self.sequence_folders = sequence_folders(data)  # the Multi-view tab's picker: --data's, then the bundled
         self.session_dir = Path(session_dir) if session_dir is not None else default_session_dir()
         self.session_dir.mkdir(parents=True, exist_ok=True)
         self.max_recording_bytes = max_recording_bytes
@@ -214,8 +221,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--port", type=int, default=8080, help="port (viser tries the next ones when it is taken)")
     parser.add_argument("--weights", default=None, help="GHOST weights directory (default: the embedded GHOST-lite)")
     add_depth_model_arguments(parser, default=DEFAULT_DEPTH)
+    add_recon_model_arguments(parser)
     parser.add_argument(
-        "--data", default=None, help="a dataset folder to pick frames from (any layout open_dataset reads)"
+        "--data",
+        default=None,
+        help="a dataset folder to pick frames from (any layout open_dataset reads); the Multi-view tab also "
+        "lists the sequences it holds, besides the bundled assets/sequences",
     )
     parser.add_argument(
         "--session-dir",
@@ -247,6 +258,19 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def recon_model_for(args: argparse.Namespace, engine: Engine) -> ReconstructionModel:
+    """The --recon model; ``tsdf`` fuses the engine's own depth model rather than loading a second copy."""
+    if args.recon != "tsdf":
+        from ghost.cli import recon_model_from_arguments
+
+        return recon_model_from_arguments(args)
+    from ghost.downstream.common import parse_depth_options
+
+    if args.recon_weights:
+        raise ValueError("tsdf has no weights of its own; give the depth model's with --depth-weights")
+    return get_recon_model("tsdf", depth=engine.depth_model, **parse_depth_options(args.recon_option))
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -269,8 +293,18 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 2
     try:
+        recon_model = recon_model_for(args, engine)
+    except (ValueError, FileNotFoundError, ImportError) as error:
+        print(
+            f"ghost-viz: cannot load the reconstruction model {args.recon!r}: {error}\n"
+            f"Pass --recon NAME[:ARG]; registered: {', '.join(available_recon_models())}",
+            file=sys.stderr,
+        )
+        return 2
+    try:
         app = GhostVizApp(
             engine,
+            recon_model=recon_model,
             host=args.host,
             port=args.port,
             data=args.data,

@@ -104,6 +104,22 @@ class ExportPanel:
 
 
 @dataclass
+class MultiViewPanel:
+    add_view: viser.GuiUploadButtonHandle
+    clear: viser.GuiButtonHandle
+    sequence: viser.GuiDropdownHandle | None
+    load_sequence: viser.GuiButtonHandle | None
+    views: viser.GuiMarkdownHandle
+    reconstruct: viser.GuiButtonHandle
+    progress: viser.GuiProgressBarHandle
+    status: viser.GuiMarkdownHandle
+    metrics: viser.GuiMarkdownHandle
+    cloud_format: viser.GuiDropdownHandle
+    export_raw: viser.GuiButtonHandle
+    export_ghost: viser.GuiButtonHandle
+
+
+@dataclass
 class Panels:
     input: InputPanel
     layers: LayerPanel
@@ -111,13 +127,18 @@ class Panels:
     debug: DebugPanel
     metrics: viser.GuiMarkdownHandle
     export: ExportPanel
+    multiview: MultiViewPanel
 
 
-def make_panels(gui: viser.GuiApi, *, frames: list[str], view: ViewSettings, fov_deg: float) -> Panels:
+def make_panels(
+    gui: viser.GuiApi, *, frames: list[str], view: ViewSettings, fov_deg: float, sequences: list[str] = ()
+) -> Panels:
     """Build one tab's GUI in ``gui`` (a ``client.gui``): one tab of the tab group per panel."""
     tabs = gui.add_tab_group()
     with tabs.add_tab("Input", viser.Icon.PHOTO):
         inputs = _input_panel(gui, frames, fov_deg)
+    with tabs.add_tab("Multi-view", viser.Icon.BOX_MULTIPLE):
+        multiview = _multiview_panel(gui, list(sequences))
     with tabs.add_tab("Layers", viser.Icon.STACK_2):
         grid = gui.add_html(layers_html({}))
         scale = gui.add_markdown("")
@@ -143,8 +164,9 @@ def make_panels(gui: viser.GuiApi, *, frames: list[str], view: ViewSettings, fov
     with tabs.add_tab("Export", viser.Icon.DOWNLOAD):
         export = _export_panel(gui)
     return Panels(
-        input=inputs, layers=LayerPanel(grid, scale), view=view_panel, debug=debug, metrics=metrics, export=export
-    )
+        input=inputs, layers=LayerPanel(grid, scale), view=view_panel, debug=debug, metrics=metrics, export=export,
+        multiview=multiview,
+    )  # fmt: skip
 
 
 def _input_panel(gui: viser.GuiApi, frames: list[str], fov_deg: float) -> InputPanel:
@@ -234,6 +256,33 @@ def _export_panel(gui: viser.GuiApi) -> ExportPanel:
     layers = gui.add_button("Layers (NPZ)", icon=viser.Icon.FILE_ZIP)
     recording = gui.add_button("Session recording (.rrd)", icon=viser.Icon.MOVIE)
     return ExportPanel(figure_dpi, figure_png, figure_pdf, cloud_format, clouds, layers, recording)
+
+
+def _multiview_panel(gui: viser.GuiApi, sequences: list[str]) -> MultiViewPanel:
+    """Several views of one scene (``ghost_viz.multiview``): photos or a sequence, Reconstruct, metrics, export."""
+    gui.add_markdown("Several views of one scene: each reconstructed from the photos and from GHOST's images.")
+    add_view = gui.add_upload_button(
+        "Add view", icon=viser.Icon.PHOTO_PLUS, mime_type=PHOTO_MIME, hint="one photo per click, all of one size"
+    )
+    clear = gui.add_button("Clear views", icon=viser.Icon.TRASH)
+    sequence = load_sequence = None
+    if sequences:
+        sequence = gui.add_dropdown("Sequence", tuple(sequences), initial_value=sequences[0])
+        load_sequence = gui.add_button("Load sequence", icon=viser.Icon.DATABASE, hint="its views, cameras and truth")
+    views = gui.add_markdown("No views loaded.")
+    reconstruct = gui.add_button("Reconstruct", icon=viser.Icon.PLAYER_PLAY)
+    progress = gui.add_progress_bar(0.0, animated=False)
+    status = gui.add_markdown("")
+    with gui.add_folder("Metrics (Table 4)"):
+        metrics = gui.add_markdown("No reconstruction yet.")
+    with gui.add_folder("Export"):
+        cloud_format = gui.add_dropdown("Format", ("ply", "glb"), initial_value="ply")
+        export_raw = gui.add_button("Reconstruction: raw views", icon=viser.Icon.CLOUD_DOWNLOAD)
+        export_ghost = gui.add_button("Reconstruction: GHOST views", icon=viser.Icon.CLOUD_DOWNLOAD)
+    return MultiViewPanel(
+        add_view, clear, sequence, load_sequence, views, reconstruct, progress, status, metrics, cloud_format,
+        export_raw, export_ghost,
+    )  # fmt: skip
 
 
 def _thumb(image: np.ndarray, width: int = GUI_IMAGE_WIDTH) -> np.ndarray:

@@ -30,6 +30,9 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from ghost.visualize import layer_images, to_uint8
+from ghost_viz.multiview_data import ROW_TITLES, MultiViewResult
+from ghost_viz.multiview_data import metrics_markdown as metrics_table
+from ghost_viz.multiview_scene import SceneCloud
 from ghost_viz.panels import metrics_markdown
 from ghost_viz.scene import Cloud
 from ghost_viz.state import CLOUD_TITLES, CLOUDS, RunResult
@@ -37,6 +40,7 @@ from ghost_viz.state import CLOUD_TITLES, CLOUDS, RunResult
 log = logging.getLogger(__name__)
 
 RECORDING_POINTS = 20_000  # per cloud; the DepthImage beside it keeps every pixel
+MULTIVIEW_POINTS = 100_000  # per multi-view cloud: its views' images are logged beside it
 MAX_RECORDING_BYTES = 256 * 2**20  # per tab: about 100 runs of a 640x480 photo
 OPEN_SUFFIX = ".open"
 
@@ -47,20 +51,31 @@ LAYER_TITLES = {
 
 
 def blueprint() -> rrb.Blueprint:
-    """3D views of the three clouds side by side, the layers below, the metrics at the bottom."""
+    """A tab per mode. One photo: 3D views of the three clouds side by side, the layers below, the metrics
+    at the bottom. Multi-view: the reconstructions and the ground truth side by side, Table 4 below."""
     views_3d = [rrb.Spatial3DView(origin=f"world/{name}", name=CLOUD_TITLES[name]) for name in CLOUDS]
     layers = [rrb.Spatial2DView(origin=f"layers/{key}", name=title) for key, title in LAYER_TITLES.items()]
     depth = [rrb.Spatial2DView(origin=f"world/{name}/camera", name=f"depth: {CLOUD_TITLES[name]}") for name in CLOUDS]
+    multiview = [rrb.Spatial3DView(origin=f"multiview/{name}", name=title) for name, title in ROW_TITLES.items()]
     return rrb.Blueprint(
-        rrb.Vertical(
-            rrb.Horizontal(*views_3d),
-            rrb.Horizontal(*layers),
-            rrb.Horizontal(
-                *depth,
-                rrb.TextDocumentView(origin="metrics/table", name="metrics"),
-                rrb.TimeSeriesView(origin="metrics", name="metrics per run"),
+        rrb.Tabs(
+            rrb.Vertical(
+                rrb.Horizontal(*views_3d),
+                rrb.Horizontal(*layers),
+                rrb.Horizontal(
+                    *depth,
+                    rrb.TextDocumentView(origin="metrics/table", name="metrics"),
+                    rrb.TimeSeriesView(origin="metrics", name="metrics per run"),
+                ),
+                row_shares=[3, 1, 1],
+                name="One photo",
             ),
-            row_shares=[3, 1, 1],
+            rrb.Vertical(
+                rrb.Horizontal(*multiview),
+                rrb.TextDocumentView(origin="multiview/metrics", name="Table 4"),
+                row_shares=[3, 1],
+                name="Multi-view",
+            ),
         ),
         collapse_panels=True,
     )
@@ -132,6 +147,42 @@ class TabRecording:
         for key, values in _scalar_metrics(result).items():
             rec.log(f"metrics/{key}", rr.Scalars(values))
         rec.log("metrics/table", rr.TextDocument(metrics_markdown(result), media_type=rr.MediaType.MARKDOWN))
+        rec.flush()
+        return True
+
+    def log_multiview(self, result: MultiViewResult, clouds: dict[str, SceneCloud]) -> bool:
+        """Log one multi-view reconstruction (timeline ``multiview``): per reconstruction, one entity per
+        view (``multiview/<row>/views/<view>``: its pose as a Transform3D, a Pinhole with its K, and the image
+        that row reconstructed) and the fused cloud; the ground truth's cloud; Table 4. Everything is in
+        the frame the tab shows (``ghost_viz.multiview_scene``). False when the cap stopped it."""
+        if self.closed:
+            return True
+        if self.full:
+            return False
+        rec = self.stream
+        rec.set_time("multiview", sequence=result.index)
+        h, w = result.sequence.size
+        for name in ("raw", "ghost", "gt"):
+            cloud = clouds.get(name)
+            if cloud is None:  # no ground truth this time: clear what an earlier run logged
+                rec.log(f"multiview/{name}/points", rr.Clear(recursive=False))
+                continue
+            rec.log(f"multiview/{name}", rr.ViewCoordinates.RDF, static=True)
+            if name != "gt":
+                images = result.images(name)
+                for i, view in enumerate(result.sequence.views):
+                    entity = f"multiview/{name}/views/{view.name}"
+                    cameras = cloud.cameras
+                    rec.log(entity, rr.Transform3D(translation=cameras.positions[i], mat3x3=cameras.rotations[i]))
+                    rec.log(entity, rr.Pinhole(image_from_camera=cameras.K[i], width=w, height=h,
+                                               camera_xyz=rr.ViewCoordinates.RDF))  # fmt: skip
+                    rec.log(f"{entity}/image", rr.Image(to_uint8(images[i])).compress(jpeg_quality=85))
+            step = max(1, math.ceil(len(cloud.points) / MULTIVIEW_POINTS))
+            rec.log(
+                f"multiview/{name}/points",
+                rr.Points3D(cloud.points[::step], colors=cloud.colours[::step], radii=rr.Radius.ui_points(1.5)),
+            )
+        rec.log("multiview/metrics", rr.TextDocument(metrics_table(result), media_type=rr.MediaType.MARKDOWN))
         rec.flush()
         return True
 

@@ -41,6 +41,7 @@ from ghost_viz.inputs import (
     parse_intrinsics,
     validate_intrinsics,
 )
+from ghost_viz.multiview import MultiView
 from ghost_viz.panels import Panels, gui_pictures, layers_html, make_panels, metrics_markdown
 from ghost_viz.rerun_log import TabRecording, recording_path
 from ghost_viz.scene import Cloud, SceneLayout, build_clouds, draw_clouds
@@ -126,7 +127,11 @@ class Tab:
         self.state = TabState(client.client_id)
         self.state.view.shown_points = app.shown_points
         self.panels: Panels = make_panels(
-            client.gui, frames=app.frame_names, view=self.state.view, fov_deg=self.state.options.fov_deg
+            client.gui,
+            frames=app.frame_names,
+            view=self.state.view,
+            fov_deg=self.state.options.fov_deg,
+            sequences=list(app.sequence_folders),
         )
         self.recording = TabRecording(
             recording_path(app.session_dir, client.client_id),
@@ -149,6 +154,7 @@ class Tab:
         if hasattr(client.camera, "on_update"):
             client.camera.on_update(self._on_camera)
         self._wire()
+        self.multiview = MultiView(self, self.panels.multiview)  # the Multi-view tab: its own handlers
         self.upload_limits = UploadLimits.watch(client, lambda title, body: self.notify(title, body, color="red"))
 
     # --- plumbing ------------------------------------------------------------------------------
@@ -403,6 +409,7 @@ class Tab:
                 cloud_notes = []
             self.clouds = clouds
             self.layout = draw_clouds(self.client.scene, clouds, self.state.view)
+            self.multiview.leave()  # a photo's run is shown: the scene goes back to its clouds
             self.client.flush()
             timings["clouds"] = time.perf_counter() - start
             total = time.perf_counter() - t0 if t0 is not None else None
@@ -518,7 +525,9 @@ class Tab:
         try:
             while self._redraw_wanted:
                 self._redraw_wanted = False
-                if self.clouds:
+                if self.multiview.active:  # the photo's clouds are hidden: the next run draws them anew
+                    self.multiview.redraw()
+                elif self.clouds:
                     self.layout = draw_clouds(self.client.scene, self.clouds, self.state.view)
                     self._show_layout(self.layout)
         finally:
@@ -537,7 +546,7 @@ class Tab:
         return viser_internals.camera_reported(self.client.camera)
 
     def _on_camera(self, camera: Any) -> None:
-        if not self._camera_set and self.clouds:
+        if not self._camera_set and (self.clouds or self.multiview.active):
             self._guarded(lambda: self.reset_camera())()
             return
         aimed = self._aimed
@@ -560,14 +569,18 @@ class Tab:
 
     def reset_camera(self) -> None:
         """Look at every visible cloud, its title and its frustum from above, behind and to the left."""
-        if self.layout is None:
+        if self.multiview.active and self.multiview.layout is not None:
+            self._aim(self.multiview.layout.view_points())
+        elif self.layout is not None:
+            self._aim(self.layout.view_points(frustums=self.state.view.frustums))
+        else:
             return
-        self._aim(self.layout.view_points(frustums=self.state.view.frustums))
         self._camera_set = True
 
     def focus_glass(self) -> None:
         """Frame the transparent objects' region of every visible cloud at once."""
-        points = self.layout.glass_points() if self.layout is not None else None
+        layout = self.multiview.layout if self.multiview.active else self.layout
+        points = layout.glass_points() if layout is not None else None
         if points is None:
             raise UploadError("no glass to focus on: this run's object mask is empty")
         self._aim(points)
@@ -598,21 +611,22 @@ class Tab:
             if layout is None:
                 return renders
             saved = {n: (c.frame.visible, c.frustum.visible, c.label.visible) for n, c in layout.nodes.items()}
-            try:
-                for nodes in layout.nodes.values():  # a frustum near the render's camera would hide its cloud
-                    nodes.frustum.visible = nodes.label.visible = False
-                for name in layout.boxes:
-                    for other, nodes in layout.nodes.items():
-                        nodes.frame.visible = other == name
-                    glass = layout.glass.get(name)
-                    renders[name] = CloudRender(
-                        view=self._render(layout.samples[name], RENDER_SIZE),
-                        glass=None if glass is None else self._render(glass, GLASS_RENDER_SIZE),
-                    )
-            finally:
-                for n, (frame, frustum, label) in saved.items():
-                    nodes = layout.nodes[n]
-                    nodes.frame.visible, nodes.frustum.visible, nodes.label.visible = frame, frustum, label
+            with self.multiview.single_shown():  # the figure is of the photo's run, whichever mode is shown
+                try:
+                    for nodes in layout.nodes.values():  # a frustum near the render's camera would hide its cloud
+                        nodes.frustum.visible = nodes.label.visible = False
+                    for name in layout.boxes:
+                        for other, nodes in layout.nodes.items():
+                            nodes.frame.visible = other == name
+                        glass = layout.glass.get(name)
+                        renders[name] = CloudRender(
+                            view=self._render(layout.samples[name], RENDER_SIZE),
+                            glass=None if glass is None else self._render(glass, GLASS_RENDER_SIZE),
+                        )
+                finally:
+                    for n, (frame, frustum, label) in saved.items():
+                        nodes = layout.nodes[n]
+                        nodes.frame.visible, nodes.frustum.visible, nodes.label.visible = frame, frustum, label
         return renders
 
     def on_export_figure(self, fmt: str, event: viser.GuiEvent) -> None:
@@ -671,6 +685,7 @@ class Tab:
         self.app.queue.cancel_owner(self)
         self.app.decode_queue.cancel_owner(self)
         self.recording.close()
+        self.multiview.close()
         self.clouds, self.layout = {}, None
         with self.shown:
             self.shown.notify_all()

@@ -101,6 +101,15 @@ class FakeNotification:
     with_close_button: bool = True
     auto_close_seconds: float | None = None
     removed: bool = False
+    titles: list[str] = field(default_factory=list)  # every title it has shown, in order
+
+    def __post_init__(self) -> None:
+        self.titles = [self.title]
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if name == "title":
+            self.__dict__.setdefault("titles", []).append(value)
+        super().__setattr__(name, value)
 
     def remove(self) -> None:
         self.removed = True
@@ -277,6 +286,7 @@ class WireClient:
             max_size=None,
             compression=None,
         )
+        sock.settimeout(None)  # the connect timeout only: an idle tab must not drop after `timeout` seconds
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
 

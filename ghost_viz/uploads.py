@@ -28,7 +28,7 @@ from ghost_viz.viser_internals import messages as _messages
 
 log = logging.getLogger(__name__)
 
-MAX_TRANSFERS = 4  # the input panel has four upload buttons
+MAX_TRANSFERS = 5  # the input panel has four upload buttons, the Multi-view tab one
 MAX_BUFFERED_BYTES = 2 * MAX_UPLOAD_BYTES  # what one tab may hold in unfinished uploads at once
 MAX_PARTS = 4096  # 12.5 KB a part on average for a 50 MB file
 
