@@ -41,7 +41,8 @@ def _write_depths(folder: Path, sequence: Sequence, factors, variant: str = "raw
 
 
 def test_the_bundled_sequence_reads_with_its_cameras_and_objects(sequence):
-    assert len(open_sequences(BUNDLED)) == 1 and open_sequences(BUNDLED).names == ["scene-000"]
+    assert open_sequences(BUNDLED).names == ["scene-000", "scene-002"]  # 12 hand-held views, 8 on an orbit
+    assert len(open_sequences(BUNDLED)[1]) == 8
     assert len(open_sequences(BUNDLED / "scene-000")) == 1  # a sequence folder is a set of one
     assert len(sequence) == 12 and sequence.size == (192, 256) and sequence.poses.shape == (12, 4, 4)
     assert all(view.mask.any() and view.depth.max() > 0 for view in sequence.views)
@@ -174,7 +175,7 @@ def test_photos_without_poses_get_colmaps_cameras_in_metres(sequence, tmp_path):
 def test_eval_recon_writes_table_4_for_raw_and_ghost(tmp_path):
     out = tmp_path / "eval"
     run = subprocess.run(
-        [sys.executable, "-m", "ghost.cli", "eval-recon", "--data", str(BUNDLED), "--out", str(out)],
+        [sys.executable, "-m", "ghost.cli", "eval-recon", "--data", str(BUNDLED), "--limit", "1", "--out", str(out)],
         capture_output=True, text=True, timeout=600, cwd=ROOT,
     )  # fmt: skip
     assert run.returncode == 0, run.stderr[-3000:]
