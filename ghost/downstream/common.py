@@ -39,13 +39,14 @@ class MissingWeightsError(FileNotFoundError):
     """A foundation model's weights were not given or are not where the user said."""
 
 
-def import_package(module: str, *, model: str, install: str) -> ModuleType:
-    """Import ``module`` or raise one message: what is missing and the command that installs it."""
+def import_package(module: str, *, model: str, install: str, kind: str = "depth model") -> ModuleType:
+    """Import ``module`` or raise one message: what is missing and the command that installs it.
+    ``kind`` names what the model is in that message ("depth model", "reconstruction model")."""
     try:
         return importlib.import_module(module)
     except ImportError as error:
         raise MissingPackageError(
-            f"the {model} depth model needs the Python module '{module}', which cannot be imported "
+            f"the {model} {kind} needs the Python module '{module}', which cannot be imported "
             f"({error}). Install it with: {install}  (nothing is downloaded at run time)."
         ) from error
 

@@ -24,14 +24,13 @@ and units.
 
 from __future__ import annotations
 
-import importlib
 from pathlib import Path
 from types import ModuleType
 
 import numpy as np
 
 from ghost import geometry
-from ghost.downstream.common import Letterbox, MissingPackageError, find_weights
+from ghost.downstream.common import Letterbox, find_weights, import_package
 from ghost.recon.base import Reconstruction
 
 RECON_FLAG = "--recon-weights PATH"
@@ -43,14 +42,8 @@ def find_recon_weights(path: str | Path | None, *, model: str, names: tuple[str,
 
 
 def import_recon_package(module: str, *, model: str, install: str) -> ModuleType:
-    """Import ``module`` or raise one message: what is missing and the command that installs it."""
-    try:
-        return importlib.import_module(module)
-    except ImportError as error:
-        raise MissingPackageError(
-            f"the {model} reconstruction model needs the Python module '{module}', which cannot be "
-            f"imported ({error}). Install it with: {install}  (nothing is downloaded at run time)."
-        ) from error
+    """``ghost.downstream.common.import_package`` with the reconstruction wording."""
+    return import_package(module, model=model, install=install, kind="reconstruction model")
 
 
 # --- camera conventions -------------------------------------------------------------------------
