@@ -3,7 +3,8 @@
 The person adds photos one at a time (viser's upload button takes one file) or loads a sequence (from
 ``--data`` or the bundled ``assets/sequences``), then presses Reconstruct. GHOST runs on every view and
 the reconstruction model (``app.recon_model``; default: TSDF fusion of the engine's depth model) on the
-raw views and on GHOST's, each step a job of the app's one model queue, so other tabs' runs take their
+raw views and on GHOST's (photos without poses: the default takes COLMAP's cameras of the photos for
+GHOST's views too), each step a job of the app's one model queue, so other tabs' runs take their
 turns in between; the tab's notification and progress bar say which view is running. Both
 reconstructions are drawn as soon as they exist; with ground truth they are then aligned onto it,
 drawn again beside the true surface, and scored as the paper's Table 4 (``score_reconstruction``).
@@ -30,6 +31,7 @@ import numpy as np
 import viser
 
 from ghost.data import Sample
+from ghost.recon.fusion import DepthFusion
 from ghost_viz import export
 from ghost_viz.inputs import UploadError, decode_image
 from ghost_viz.multiview_data import (
@@ -213,16 +215,21 @@ class MultiView:
             timings[f"ghost_{i}"] = time.perf_counter() - start
         self._composites = {id(v.rgb): (v.rgb, c) for v, c in zip(sequence.views, composites, strict=True)}
         reconstructions = {}
+        K, poses = sequence.K, sequence.poses
         for row, images in (("raw", [v.rgb for v in sequence.views]), ("ghost", composites)):
             progress.step(f"Reconstructing the {ROW_TITLES[row]}", getattr(model, "name", ""))
             keys = [f"{v.name}/{row}" for v in sequence.views]
-            job = functools.partial(model.reconstruct, images, K=sequence.K, poses=sequence.poses, keys=keys)
+            job = functools.partial(model.reconstruct, images, K=K, poses=poses, keys=keys)
             start = time.perf_counter()
             try:
                 reconstructions[row] = self._queued(job, progress)
             except ValueError as error:  # the model's own message, meant for the person
                 raise UploadError(f"the {ROW_TITLES[row]}: {error}") from error
             timings[f"recon_{row}"] = time.perf_counter() - start
+            if poses is None and isinstance(model, DepthFusion):
+                # COLMAP placed the photos; GHOST repaints only the glass, so its views keep those cameras:
+                # the two fusions then differ by their depth alone, and COLMAP runs once.
+                K, poses = reconstructions["raw"].K, reconstructions["raw"].poses
         with self.lock:
             self.runs += 1
             index = self.runs

@@ -206,6 +206,8 @@ def test_uploaded_photos_reconstruct_without_poses(tab, picked):
     result = mv.result
     assert result.input.source == "upload" and result.metrics is None and result.alignments is None
     assert set(mv.clouds) == {"raw", "ghost"}
+    raw, ghost = result.reconstructions["raw"], result.reconstructions["ghost"]
+    assert np.array_equal(ghost.poses, raw.poses) and np.array_equal(ghost.K, raw.K)  # COLMAP ran on the photos
     _assert_side_by_side(mv.layout, ("raw", "ghost"))
     assert all(len(mv.layout.frustums[n]) == 4 for n in ("raw", "ghost"))
     assert "No ground truth" in mv.panel.metrics.content
