@@ -101,8 +101,25 @@ def test_the_readme_python_example_runs_and_writes_the_glass_cloud(tmp_path, mon
     import trimesh
 
     root = Path(__file__).resolve().parents[1]
-    (code,) = re.findall(r"```python\n(.*?)```", (root / "README.md").read_text(), flags=re.S)
+    blocks = re.findall(r"```python\n(.*?)```", (root / "README.md").read_text(), flags=re.S)
+    (code,) = [block for block in blocks if '"glass.ply"' in block]
     monkeypatch.chdir(root)
     exec(compile(code.replace('"glass.ply"', repr(str(tmp_path / "glass.ply"))), "README.md", "exec"), {})
     cloud = trimesh.load(tmp_path / "glass.ply")
     assert len(cloud.vertices) > 1000 and np.isfinite(cloud.vertices).all()
+
+
+def test_the_readme_multi_view_example_runs_and_writes_the_fused_surface(tmp_path, monkeypatch):
+    """The README's multi-view example: GHOST on every view of the bundled sequence, then TSDF fusion."""
+    import re
+    from pathlib import Path
+
+    import trimesh
+
+    root = Path(__file__).resolve().parents[1]
+    blocks = re.findall(r"```python\n(.*?)```", (root / "README.md").read_text(), flags=re.S)
+    (code,) = [block for block in blocks if '"ghost.ply"' in block]
+    monkeypatch.chdir(root)
+    exec(compile(code.replace('"ghost.ply"', repr(str(tmp_path / "ghost.ply"))), "README.md", "exec"), {})
+    surface = trimesh.load(tmp_path / "ghost.ply")
+    assert len(surface.faces) > 10_000 and np.isfinite(surface.vertices).all()
