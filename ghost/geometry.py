@@ -93,6 +93,33 @@ def flip_intrinsics(K: np.ndarray, width: int) -> np.ndarray:
     return out
 
 
+# --- rigid poses (world-to-camera, OpenCV camera) -------------------------------------------
+
+
+def invert_rigid(poses: np.ndarray) -> np.ndarray:
+    """The inverses (N, 4, 4) of rigid transforms (N, 3|4, 4): camera-to-world <-> world-to-camera."""
+    poses = np.asarray(poses, dtype=np.float64)
+    if poses.ndim != 3 or poses.shape[1:] not in ((3, 4), (4, 4)):
+        raise ValueError(f"rigid transforms must be (N, 3, 4) or (N, 4, 4), got {poses.shape}")
+    rotation, translation = poses[:, :3, :3], poses[:, :3, 3]
+    out = np.tile(np.eye(4), (len(poses), 1, 1))
+    out[:, :3, :3] = rotation.transpose(0, 2, 1)
+    out[:, :3, 3] = -np.einsum("nji,nj->ni", rotation, translation)
+    return out
+
+
+def camera_centres(poses: np.ndarray) -> np.ndarray:
+    """(N, 3) optical centres of world-to-camera poses (N, 3|4, 4): -R^T t."""
+    return invert_rigid(poses)[:, :3, 3]
+
+
+def camera_to_world(points: np.ndarray, world_to_camera: np.ndarray) -> np.ndarray:
+    """Camera points (..., 3) of one view into the world frame: R^T (x - t)."""
+    pose = np.asarray(world_to_camera, dtype=np.float64)
+    rotation, translation = pose[:3, :3], pose[:3, 3]
+    return (np.asarray(points, dtype=np.float64) - translation) @ rotation
+
+
 # --- back-projection --------------------------------------------------------------------------
 
 

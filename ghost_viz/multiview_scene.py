@@ -61,14 +61,6 @@ class SceneCloud:
     cameras: Cameras
 
 
-def rigid_inverse(pose: np.ndarray) -> np.ndarray:
-    """The inverse of a rigid (4, 4) transform."""
-    out = np.eye(4)
-    out[:3, :3] = pose[:3, :3].T
-    out[:3, 3] = -pose[:3, :3].T @ pose[:3, 3]
-    return out
-
-
 def transform(points: np.ndarray, matrix: np.ndarray) -> np.ndarray:
     """(M, 3) points through a (4, 4) transform."""
     return np.asarray(points, np.float64) @ matrix[:3, :3].T + matrix[:3, 3]
@@ -84,7 +76,7 @@ def cameras_in(poses: np.ndarray, K: np.ndarray, size: tuple[int, int], images, 
     possibly with a scale)."""
     scale = float(np.cbrt(np.linalg.det(matrix[:3, :3])))
     rotation = matrix[:3, :3] / scale
-    to_world = np.stack([rigid_inverse(p) for p in np.asarray(poses, np.float64)])
+    to_world = geometry.invert_rigid(poses)
     positions = transform(to_world[:, :3, 3], matrix)
     rotations = np.einsum("ij,njk->nik", rotation, to_world[:, :3, :3])
     return Cameras(rotations, positions, np.asarray(K, np.float64), size, tuple(_thumb(i) for i in images))

@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 
 from ghost import geometry
-from ghost.data.sequence import Sequence, camera_centres, camera_to_world, open_sequences, read_sequence
+from ghost.data.sequence import Sequence, open_sequences, read_sequence
 from ghost.downstream import get_depth_model
+from ghost.geometry import camera_centres, camera_to_world
 from ghost.recon import Reconstruction, get_recon_model
 from ghost.recon.base import check_views
 from ghost.recon.evaluate import REGIONS, score_reconstruction

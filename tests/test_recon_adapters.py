@@ -28,11 +28,11 @@ from torch import nn
 
 from ghost import geometry
 from ghost.downstream.common import MissingPackageError, MissingWeightsError
+from ghost.geometry import invert_rigid
 from ghost.recon import get_recon_model
 from ghost.recon.common import (
     camera_spread,
     fit_intrinsics,
-    invert_rigid,
     pose_scale,
     to_reconstruction,
     world_points,

@@ -72,7 +72,7 @@ class Sequence:
         """(N, 3) the views' optical centres in the world frame."""
         if self.poses is None:
             raise ValueError(f"sequence {self.name!r} has no poses")
-        return camera_centres(self.poses)
+        return geometry.camera_centres(self.poses)
 
     def world_points(self, *, region: str = "scene") -> np.ndarray:
         """The true surface seen by every view, (M, 3) world points from the views' depth.
@@ -87,7 +87,7 @@ class Sequence:
             if view.depth is None or view.K is None:
                 raise ValueError(f"sequence {self.name!r}: view {view.name!r} has no depth or K")
             keep = view_region(view, region) & (view.depth > 0)
-            clouds.append(camera_to_world(geometry.backproject(view.depth, view.K)[keep], pose))
+            clouds.append(geometry.camera_to_world(geometry.backproject(view.depth, view.K)[keep], pose))
         return np.concatenate(clouds)
 
 
@@ -100,20 +100,6 @@ def view_region(view: Sample, region: str) -> np.ndarray:
             raise ValueError(f"view {view.name!r} has no mask, so it has no objects' region")
         return view.mask
     raise ValueError(f"region must be 'objects' or 'scene', not {region!r}")
-
-
-def camera_centres(poses: np.ndarray) -> np.ndarray:
-    """(N, 3) optical centres of world-to-camera poses (N, 4, 4): -R^T t."""
-    poses = np.asarray(poses, dtype=np.float64)
-    rotation, translation = poses[:, :3, :3], poses[:, :3, 3]
-    return -np.einsum("nji,nj->ni", rotation, translation)
-
-
-def camera_to_world(points: np.ndarray, world_to_camera: np.ndarray) -> np.ndarray:
-    """Camera points (..., 3) of one view into the world frame."""
-    pose = np.asarray(world_to_camera, dtype=np.float64)
-    rotation, translation = pose[:3, :3], pose[:3, 3]
-    return (np.asarray(points, dtype=np.float64) - translation) @ rotation
 
 
 def read_sequence(root: str | Path) -> Sequence:

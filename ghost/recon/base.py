@@ -56,7 +56,7 @@ class Reconstruction:
 
     def camera_centres(self) -> np.ndarray:
         """(N, 3) the cameras' optical centres in the reconstruction's world frame."""
-        from ghost.data.sequence import camera_centres
+        from ghost.geometry import camera_centres
 
         return camera_centres(self.poses)
 

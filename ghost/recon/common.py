@@ -59,16 +59,6 @@ def homogeneous(extrinsics: np.ndarray) -> np.ndarray:
     return out
 
 
-def invert_rigid(poses: np.ndarray) -> np.ndarray:
-    """The inverses of rigid transforms (N, 3|4, 4): camera-to-world <-> world-to-camera, (N, 4, 4)."""
-    poses = homogeneous(poses)
-    rotation, translation = poses[:, :3, :3], poses[:, :3, 3]
-    out = np.tile(np.eye(4), (len(poses), 1, 1))
-    out[:, :3, :3] = rotation.transpose(0, 2, 1)
-    out[:, :3, 3] = -np.einsum("nji,nj->ni", rotation, translation)
-    return out
-
-
 def edge_to_centre_K(K: np.ndarray) -> np.ndarray:
     """(N, 3, 3) K with the principal point in image-edge units (centre W / 2) in ours ((W - 1) / 2)."""
     out = np.array(K, dtype=np.float64)
@@ -92,8 +82,7 @@ def world_points(depth: np.ndarray, K: np.ndarray, poses: np.ndarray) -> np.ndar
     poses = homogeneous(poses)
     out = np.zeros(depth.shape + (3,), dtype=np.float32)
     for i, (d, k, pose) in enumerate(zip(depth, np.asarray(K, dtype=np.float64), poses, strict=True)):
-        camera = geometry.backproject(d, k).astype(np.float64)
-        world = (camera - pose[:3, 3]) @ pose[:3, :3]  # X_w = R^T (X_c - t)
+        world = geometry.camera_to_world(geometry.backproject(d, k), pose)
         valid = np.isfinite(d) & (d > 0)
         out[i][valid] = world[valid]
     return out
@@ -101,7 +90,7 @@ def world_points(depth: np.ndarray, K: np.ndarray, poses: np.ndarray) -> np.ndar
 
 def camera_spread(poses: np.ndarray) -> float:
     """The RMS distance of the cameras' centres (of world-to-camera ``poses``) from their mean."""
-    centres = invert_rigid(poses)[:, :3, 3]
+    centres = geometry.camera_centres(homogeneous(poses))
     return float(np.sqrt(np.mean(np.sum((centres - centres.mean(axis=0)) ** 2, axis=1))))
 
 

@@ -54,13 +54,13 @@ from ghost.downstream.da3 import (
     preprocess,
     variant_kind,
 )
+from ghost.geometry import invert_rigid
 from ghost.recon.base import Reconstruction, check_views
 from ghost.recon.common import (
     edge_to_centre_K,
     find_recon_weights,
     homogeneous,
     import_recon_package,
-    invert_rigid,
     to_reconstruction,
 )
 

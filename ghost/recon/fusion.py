@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ghost import geometry
 from ghost.downstream.base import DepthModel
 from ghost.recon.base import Reconstruction, check_views
 
@@ -200,10 +201,8 @@ def raycast(surface, K: np.ndarray, poses: np.ndarray, size: tuple[int, int]) ->
     v, u = np.mgrid[0:h, 0:w]
     pixels = np.stack([u, v, np.ones_like(u)], axis=-1).reshape(-1, 3).astype(np.float64)
     out = np.zeros((len(poses), h, w, 3), dtype=np.float32)
-    for i, (k, pose) in enumerate(zip(K, poses, strict=True)):
-        rotation, translation = pose[:3, :3], pose[:3, 3]
-        directions = (pixels @ np.linalg.inv(k).T) @ rotation  # camera rays (z = 1) into the world frame
-        origin = -rotation.T @ translation
+    for i, (k, pose, origin) in enumerate(zip(K, poses, geometry.camera_centres(poses), strict=True)):
+        directions = (pixels @ np.linalg.inv(k).T) @ pose[:3, :3]  # camera rays (z = 1) into the world frame
         rays = np.concatenate([np.broadcast_to(origin, directions.shape), directions], axis=1).astype(np.float32)
         hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
         seen = np.isfinite(hit)

@@ -57,8 +57,9 @@ from ghost.downstream.common import (
     select_device,
     to_chw,
 )
+from ghost.geometry import invert_rigid
 from ghost.recon.base import Reconstruction, check_views
-from ghost.recon.common import find_recon_weights, import_recon_package, invert_rigid, to_reconstruction
+from ghost.recon.common import find_recon_weights, import_recon_package, to_reconstruction
 
 INSTALL = "pip install git+https://github.com/facebookresearch/map-anything.git"
 WEIGHTS_SOURCE = (

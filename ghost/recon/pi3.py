@@ -39,13 +39,13 @@ from typing import Any, Literal
 import numpy as np
 
 from ghost.downstream.common import Letterbox, load_state, read_json, resize_image, select_device, to_chw
+from ghost.geometry import invert_rigid
 from ghost.recon.base import Reconstruction, check_views
 from ghost.recon.common import (
     centre_to_edge_K,
     find_recon_weights,
     fit_intrinsics,
     import_recon_package,
-    invert_rigid,
     to_reconstruction,
 )
 

@@ -22,7 +22,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from ghost import geometry
-from ghost.data.sequence import camera_to_world
 
 
 @dataclass(frozen=True)
@@ -91,7 +90,7 @@ def sweep_scales(
 def _costs(factors: np.ndarray, view: tuple, images, K, poses, sweep: ScaleSweep) -> np.ndarray:
     """The cost of each factor for one view: (its camera points, their colours, its pose, its neighbours)."""
     points, colours, pose, others = view
-    worlds = (camera_to_world(f * points, pose) for f in factors)
+    worlds = (geometry.camera_to_world(f * points, pose) for f in factors)
     return np.array([_cost(world, colours, others, images, K, poses, sweep) for world in worlds])
 
 
