@@ -254,8 +254,9 @@ def add_recon_model_arguments(parser: argparse.ArgumentParser) -> None:
                         help="extra reconstruction adapter option, repeatable (e.g. device=cuda)")  # fmt: skip
 
 
-def recon_model_from_arguments(args: argparse.Namespace):
-    """The ReconstructionModel the flags name; ``tsdf`` fuses the ``--depth`` model's depth."""
+def recon_model_from_arguments(args: argparse.Namespace, *, depth_model: Any = None):
+    """The ReconstructionModel the flags name; ``tsdf`` fuses ``depth_model``'s depth, or the ``--depth``
+    model's when none is given (the app passes the one it already loaded)."""
     from ghost.downstream.common import parse_depth_options
     from ghost.recon import get_recon_model
 
@@ -267,7 +268,8 @@ def recon_model_from_arguments(args: argparse.Namespace):
 
         if "weights" in options:
             raise ValueError("tsdf has no weights of its own; give the depth model's with --depth-weights")
-        return get_recon_model("tsdf", depth=get_depth_model(args.depth, **depth_model_options(args)), **options)
+        depth_model = depth_model or get_depth_model(args.depth, **depth_model_options(args))
+        return get_recon_model("tsdf", depth=depth_model, **options)
     return get_recon_model(args.recon, **options)
 
 

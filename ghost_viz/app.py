@@ -24,10 +24,15 @@ import numpy as np
 import viser
 
 from ghost.checkpoint import CheckpointError
-from ghost.cli import add_depth_model_arguments, add_recon_model_arguments, depth_model_options
+from ghost.cli import (
+    add_depth_model_arguments,
+    add_recon_model_arguments,
+    depth_model_options,
+    recon_model_from_arguments,
+)
 from ghost.data import Sample, open_dataset
 from ghost.downstream import available_depth_models
-from ghost.recon import ReconstructionModel, available_recon_models, get_recon_model
+from ghost.recon import ReconstructionModel, available_recon_models
 from ghost.recon.fusion import DepthFusion
 from ghost_viz.engine import Engine
 from ghost_viz.inputs import fit_for_models
@@ -260,15 +265,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def recon_model_for(args: argparse.Namespace, engine: Engine) -> ReconstructionModel:
     """The --recon model; ``tsdf`` fuses the engine's own depth model rather than loading a second copy."""
-    if args.recon != "tsdf":
-        from ghost.cli import recon_model_from_arguments
-
-        return recon_model_from_arguments(args)
-    from ghost.downstream.common import parse_depth_options
-
-    if args.recon_weights:
-        raise ValueError("tsdf has no weights of its own; give the depth model's with --depth-weights")
-    return get_recon_model("tsdf", depth=engine.depth_model, **parse_depth_options(args.recon_option))
+    return recon_model_from_arguments(args, depth_model=engine.depth_model)
 
 
 def main(argv: list[str] | None = None) -> int:
