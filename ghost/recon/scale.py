@@ -81,7 +81,10 @@ def sweep_scales(
             continue
 
         view = (points, colours, poses[i], others)
-        best = int(np.argmin(_costs(sweep.factors, view, images, K, poses, sweep)))
+        coarse = _costs(sweep.factors, view, images, K, poses, sweep)
+        if np.ptp(coarse) == 0:  # no factor puts a point in sight of a neighbour: the depth model's scale stays
+            continue
+        best = int(np.argmin(coarse))
         fine = sweep.fine_factors(best)
         out[i] = _refined_minimum(_costs(fine, view, images, K, poses, sweep), fine)
     return out
@@ -104,10 +107,11 @@ def _cost(world, colours, others, images, K, poses, sweep: ScaleSweep) -> float:
         camera = world @ poses[j][:3, :3].T + poses[j][:3, 3]
         uv, z = geometry.project(camera, K[j])
         inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1)
-        maps = uv[inside].astype(np.float32)
-        sampled = cv2.remap(images[j], maps[:, :1], maps[:, 1:], cv2.INTER_LINEAR).reshape(-1, 3)
-        difference = np.minimum(np.abs(sampled - colours[inside]).mean(axis=1), sweep.truncation)
-        total += float(difference.sum()) + sweep.truncation * float(np.count_nonzero(~inside))
+        total += sweep.truncation * float(np.count_nonzero(~inside))
+        if inside.any():  # (cv2.remap refuses an empty map)
+            maps = uv[inside].astype(np.float32)
+            sampled = cv2.remap(images[j], maps[:, :1], maps[:, 1:], cv2.INTER_LINEAR).reshape(-1, 3)
+            total += float(np.minimum(np.abs(sampled - colours[inside]).mean(axis=1), sweep.truncation).sum())
         count += len(world)
     return total / max(count, 1)
 
