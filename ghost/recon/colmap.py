@@ -2,7 +2,11 @@
 
 ``pycolmap`` (PyPI wheels, BSD licence), the project's Python bindings of COLMAP. SIFT features, exhaustive
 matching and incremental mapping with one shared pinhole camera, as one phone or one RGB-D camera
-filmed the views. When K is known it is held fixed; else COLMAP estimates the focal length.
+filmed the views. When the incremental mapper leaves views out (it grows the model from one pair and
+drops a view it cannot attach), the same matches go to COLMAP's global mapper (GLOMAP), which solves
+for all the rotations, then all the positions, at once, and often places those views too; the model
+that places more views is kept. When K is known it is held fixed; else COLMAP estimates the focal
+length. Both mappers run with a fixed seed, so the same photos give the same cameras.
 
 COLMAP's frame is up to a scale: ``CameraEstimate.observations`` keep, for every view, the pixels
 where its sparse 3D points land and their depth in that frame, so that a metric depth model can set
@@ -14,14 +18,16 @@ Pixel convention: COLMAP puts the first pixel's centre at (0.5, 0.5), ours (``gh
 
 from __future__ import annotations
 
+import contextlib
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 INSTALL = "pip install pycolmap"
+SEED = 0
 
 
 @dataclass(frozen=True)
@@ -34,8 +40,18 @@ class CameraEstimate:
     observations: tuple[tuple[np.ndarray, np.ndarray], ...]
 
 
-def estimate_cameras(views: Sequence[np.ndarray], K: np.ndarray | None = None) -> CameraEstimate:
-    """Every view's camera by structure from motion; ValueError when COLMAP cannot place them all."""
+MAPPERS = ("auto", "incremental", "global")
+
+
+def estimate_cameras(
+    views: Sequence[np.ndarray], K: np.ndarray | None = None, *, mapper: str = "auto"
+) -> CameraEstimate:
+    """Every view's camera by structure from motion; ValueError when COLMAP cannot place them all.
+
+    mapper: "incremental", "global" (GLOMAP), or "auto": incremental, then global when views are left out.
+    """
+    if mapper not in MAPPERS:
+        raise ValueError(f"mapper must be one of {', '.join(MAPPERS)}, not {mapper!r}")
     try:
         import pycolmap
     except ImportError as error:
@@ -43,7 +59,7 @@ def estimate_cameras(views: Sequence[np.ndarray], K: np.ndarray | None = None) -
     import cv2
 
     h, w = views[0].shape[:2]
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as tmp, _quiet(pycolmap):
         tmp = Path(tmp)
         images = tmp / "images"
         images.mkdir()
@@ -53,20 +69,17 @@ def estimate_cameras(views: Sequence[np.ndarray], K: np.ndarray | None = None) -
             cv2.imwrite(str(images / name), bgr)
         reader = pycolmap.ImageReaderOptions()
         reader.camera_model = "PINHOLE"
-        mapping = pycolmap.IncrementalPipelineOptions()
         if K is not None:  # one known camera: COLMAP keeps it
             k = np.asarray(K, dtype=np.float64)[0]
             reader.camera_params = f"{k[0, 0]},{k[1, 1]},{k[0, 2] + 0.5},{k[1, 2] + 0.5}"
-            mapping.ba_refine_focal_length = False
-            mapping.ba_refine_principal_point = False
         database = tmp / "database.db"
         pycolmap.extract_features(database, images, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
                                   device=pycolmap.Device.cpu)  # fmt: skip
         pycolmap.match_exhaustive(database)
-        models = pycolmap.incremental_mapping(database, images, tmp / "sparse", options=mapping)
+        models = _map(pycolmap, database, images, tmp, mapper, fixed_camera=K is not None, views=len(views))
     if not models:
         raise ValueError("COLMAP could not reconstruct these photos: give their poses, or photos with more overlap")
-    model = max(models.values(), key=lambda m: m.num_reg_images())
+    model = max(models, key=lambda m: m.num_reg_images())
     by_name = {image.name: image for image in model.images.values() if image.has_pose}
     lost = [i for i, name in enumerate(names) if name not in by_name]
     if lost:
@@ -86,6 +99,37 @@ def estimate_cameras(views: Sequence[np.ndarray], K: np.ndarray | None = None) -
         poses.append(pose)
         observations.append(_observations(model, image, pose, w, h))
     return CameraEstimate(np.stack(Ks), np.stack(poses), tuple(observations))
+
+
+@contextlib.contextmanager
+def _quiet(pycolmap) -> Iterator[None]:
+    """COLMAP's log (glog, on stderr: every step, and its own errors when a mapper gives up) only while it
+    runs: this module's ValueErrors say what went wrong."""
+    before = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = int(pycolmap.logging.FATAL)
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = before
+
+
+def _map(pycolmap, database: Path, images: Path, tmp: Path, mapper: str, *, fixed_camera: bool, views: int) -> list:
+    """COLMAP's models of the matched photos: the incremental mapper's, then (for "auto", when it left
+    views out) the global mapper's."""
+    incremental = pycolmap.IncrementalPipelineOptions()
+    incremental.random_seed = SEED
+    glomap = pycolmap.GlobalPipelineOptions()
+    glomap.random_seed = glomap.mapper.random_seed = SEED
+    if fixed_camera:
+        incremental.ba_refine_focal_length = False
+        incremental.ba_refine_principal_point = False
+        glomap.mapper.bundle_adjustment.refine_focal_length = False
+    models = []
+    if mapper != "global":
+        models += pycolmap.incremental_mapping(database, images, tmp / "incremental", options=incremental).values()
+    if mapper != "incremental" and max((m.num_reg_images() for m in models), default=0) < views:
+        models += pycolmap.global_mapping(database, images, tmp / "global", options=glomap).values()
+    return models
 
 
 def _observations(model, image, pose: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
