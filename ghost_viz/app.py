@@ -111,6 +111,8 @@ class GhostVizApp:
         # Decoding an upload, or laying out a figure at 600 DPI, can take hundreds of MB: one at a time
         # bounds what concurrent tabs hold.
         self.decode_queue = ModelQueue(max_pending=8, name="ghost-viz-decode")
+        # COLMAP places a Multi-view tab's photos beside the model queue (ghost_viz.multiview), one run at a time.
+        self.sfm_queue = ModelQueue(max_pending=8, name="ghost-viz-sfm")
         self.dataset = open_dataset(data) if data else self._bundled_samples()
         self.frame_names: list[str] = list(self.dataset.names) if self.dataset is not None else []
         self.sequence_folders = sequence_folders(data)  # the Multi-view tab's picker: --data's, then the bundled
@@ -128,6 +130,8 @@ class GhostVizApp:
         self._connecting: set[int] = set()
         self._gone_while_connecting: set[int] = set()
         self.initial: InitialView | None = self._preload() if preload else None
+        if preload and isinstance(self.recon_model, DepthFusion):
+            self.queue.submit(self._warm_up)
         self.origin_policy = OriginPolicy.with_extra(host, allow_origins)
         with guard_handshakes(self.origin_policy):
             self.server = viser.ViserServer(host=host, port=port, verbose=False)
@@ -171,6 +175,13 @@ class GhostVizApp:
             return None
         clouds, cloud_notes = build_clouds(result, max_points=self.max_points)
         return InitialView(sample, result, cache, clouds, notes + cloud_notes)
+
+    def _warm_up(self) -> None:
+        """The Multi-view tab's first reconstruction then costs no set-up (``DepthFusion.warm_up``)."""
+        try:
+            self.recon_model.warm_up()
+        except Exception:  # the tab's own run will then say what is wrong
+            log.exception("warming up the reconstruction model failed")
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
         with self._tabs_lock:
@@ -216,6 +227,7 @@ class GhostVizApp:
         self.server.stop()
         self.queue.close()
         self.decode_queue.close()
+        self.sfm_queue.close()
 
 
 def build_parser() -> argparse.ArgumentParser:

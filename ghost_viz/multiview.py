@@ -31,7 +31,7 @@ import numpy as np
 import viser
 
 from ghost.data import Sample
-from ghost.recon.fusion import DepthFusion
+from ghost.recon.colmap import estimate_cameras
 from ghost_viz import export
 from ghost_viz.inputs import UploadError, decode_image
 from ghost_viz.multiview_data import (
@@ -45,6 +45,7 @@ from ghost_viz.multiview_data import (
     colmap_missing,
     digest,
     metrics_markdown,
+    needs_colmap,
     read_picked,
     unique_name,
     uploads_input,
@@ -97,7 +98,8 @@ class MultiView:
         self.last_timing: dict[str, float] = {}
         self.shown = threading.Condition()  # notified after every draw (tests and the benchmark wait on it)
         self._roots: dict[str, Any] = {}
-        self._composites: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # id(rgb) -> (rgb, GHOST image)
+        # id(rgb) -> (rgb, (GHOST image, GHOST's mask)): a view's GHOST pass is not run twice
+        self._composites: dict[int, tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]] = {}
         g = tab._guarded
         panel.add_view.on_upload(g(self.on_add_view))
         panel.clear.on_click(g(self.on_clear, "Cannot clear"))
@@ -179,19 +181,22 @@ class MultiView:
         future = self.tab.app.queue.submit(fn, owner=self.tab, on_position=progress.on_position)
         return future.result()
 
-    def _ghost(self, rgb: np.ndarray) -> np.ndarray:
+    def _ghost(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """GHOST's image of one view and TransDINO's mask of it."""
         hit = self._composites.get(id(rgb))
         if hit is not None and hit[0] is rgb:
             return hit[1]
-        composite = self.tab.app.engine.pipeline(rgb).composite
-        self._composites[id(rgb)] = (rgb, composite)
-        return composite
+        layers = self.tab.app.engine.pipeline(rgb)
+        self._composites[id(rgb)] = (rgb, (layers.composite, layers.mask))
+        return layers.composite, layers.mask
 
     def reconstruct(self, run_input: MultiViewInput) -> MultiViewResult | None:
         """GHOST on every view, both reconstructions, the first draw, then alignment, metrics and the final
         draw when there is ground truth; None when the tab closed meanwhile."""
         t0 = time.perf_counter()
-        progress = Progress(self.tab.client, self.panel.progress, len(run_input.sequence) + 2 + run_input.scorable)
+        colmap = needs_colmap(self.tab.app.recon_model, run_input)
+        steps = len(run_input.sequence) + 2 + colmap + run_input.scorable
+        progress = Progress(self.tab.client, self.panel.progress, steps)
         try:
             result = self._run(run_input, progress, t0)
         except CancelledError:
@@ -207,34 +212,52 @@ class MultiView:
     def _run(self, run_input: MultiViewInput, progress: Progress, t0: float) -> MultiViewResult:
         sequence, model = run_input.sequence, self.tab.app.recon_model
         timings: dict[str, float] = {}
-        composites = []
+        raw_views = [v.rgb for v in sequence.views]
+        cameras = None
+        if needs_colmap(model, run_input):
+            # COLMAP needs the photos only, and its matching and mapping leave a core idle: it places them
+            # on the app's structure-from-motion thread while GHOST repaints them.
+            cameras = self.tab.app.sfm_queue.submit(
+                functools.partial(estimate_cameras, raw_views, sequence.K, mapper=model.mapper), owner=self.tab
+            )
+        ghosted = []
         for i, view in enumerate(sequence.views, start=1):
             progress.step(f"GHOST: view {i} of {len(sequence)}", view.name)
             start = time.perf_counter()
-            composites.append(self._queued(functools.partial(self._ghost, view.rgb), progress))
+            ghosted.append(self._queued(functools.partial(self._ghost, view.rgb), progress))
             timings[f"ghost_{i}"] = time.perf_counter() - start
-        self._composites = {id(v.rgb): (v.rgb, c) for v, c in zip(sequence.views, composites, strict=True)}
+        self._composites = {id(v.rgb): (v.rgb, g) for v, g in zip(sequence.views, ghosted, strict=True)}
+        composites, masks = (tuple(layer) for layer in zip(*ghosted, strict=True))
         reconstructions = {}
         K, poses = sequence.K, sequence.poses
-        for row, images in (("raw", [v.rgb for v in sequence.views]), ("ghost", composites)):
+        options = {}
+        if cameras is not None:
+            progress.step("Placing the photos", "COLMAP: structure from motion")
+            start = time.perf_counter()
+            try:
+                options["cameras"] = cameras.result()
+            except ValueError as error:  # COLMAP's own message: which photos it could not place
+                raise UploadError(f"placing the photos: {error}") from error
+            timings["colmap_wait"] = time.perf_counter() - start
+        for row, images in (("raw", raw_views), ("ghost", composites)):
             progress.step(f"Reconstructing the {ROW_TITLES[row]}", getattr(model, "name", ""))
             keys = [f"{v.name}/{row}" for v in sequence.views]
-            job = functools.partial(model.reconstruct, images, K=K, poses=poses, keys=keys)
+            job = functools.partial(model.reconstruct, images, K=K, poses=poses, keys=keys, **options)
             start = time.perf_counter()
             try:
                 reconstructions[row] = self._queued(job, progress)
             except ValueError as error:  # the model's own message, meant for the person
                 raise UploadError(f"the {ROW_TITLES[row]}: {error}") from error
             timings[f"recon_{row}"] = time.perf_counter() - start
-            if poses is None and isinstance(model, DepthFusion):
-                # COLMAP placed the photos; GHOST repaints only the glass, so its views keep those cameras:
-                # the two fusions then differ by their depth alone, and COLMAP runs once.
-                K, poses = reconstructions["raw"].K, reconstructions["raw"].poses
+            if cameras is not None:
+                # GHOST repaints only the glass, so its views keep the photos' cameras, in the metres the raw
+                # fusion gave them: the two fusions then differ by their depth alone.
+                K, poses, options = reconstructions["raw"].K, reconstructions["raw"].poses, {}
         with self.lock:
             self.runs += 1
             index = self.runs
         name = getattr(model, "name", type(model).__name__)
-        result = MultiViewResult(index, run_input, tuple(composites), reconstructions, name, timings=timings)
+        result = MultiViewResult(index, run_input, composites, reconstructions, name, masks=masks, timings=timings)
         timings["draw"] = self.show(result)
         timings["to_scene"] = time.perf_counter() - t0
         if run_input.scorable:

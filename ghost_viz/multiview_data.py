@@ -86,6 +86,7 @@ class MultiViewResult:
     composites: tuple[np.ndarray, ...]  # (H, W, 3) float32 GHOST image per view
     reconstructions: dict[str, Reconstruction]  # "raw", "ghost"
     model: str
+    masks: tuple[np.ndarray, ...] | None = None  # (H, W) bool: TransDINO's mask of each view
     alignments: dict[str, object] | None = None  # row -> geometry.Similarity onto the ground truth
     metrics: dict[str, dict[str, float]] | None = None  # row -> score_reconstruction's metrics
     timings: dict[str, float] = field(default_factory=dict)
@@ -216,12 +217,17 @@ def check_runnable(run_input: MultiViewInput | None) -> None:
         raise UploadError(f"a reconstruction needs at least 2 views; {len(run_input.sequence)} is loaded: add another")
 
 
+def needs_colmap(model: object, run_input: MultiViewInput) -> bool:
+    """Whether ``model`` takes these views' cameras from COLMAP: the default fusion, photos without poses."""
+    from ghost.recon.fusion import DepthFusion
+
+    return run_input.sequence.poses is None and isinstance(model, DepthFusion) and model.poses != "given"
+
+
 def colmap_missing(model: object, run_input: MultiViewInput) -> str | None:
     """Why ``model`` cannot place these views, when it needs COLMAP for photos without poses and
     pycolmap is not installed; else None."""
-    from ghost.recon.fusion import DepthFusion
-
-    if run_input.sequence.poses is not None or not isinstance(model, DepthFusion) or model.poses == "given":
+    if not needs_colmap(model, run_input):
         return None
     try:
         import pycolmap  # noqa: F401

@@ -57,7 +57,7 @@ class SceneCloud:
     title: str
     points: np.ndarray  # (M, 3) float32
     colours: np.ndarray  # (M, 3) uint8
-    objects: np.ndarray | None  # (M,) bool: the transparent objects' pixels, where the views have masks
+    objects: np.ndarray | None  # (M,) bool: the objects' pixels, by the views' true masks, else by GHOST's
     cameras: Cameras
 
 
@@ -107,7 +107,10 @@ def reconstruction_cloud(result: MultiViewResult, row: str, *, aligned: bool) ->
     matrix = display_matrix(np.asarray(display, np.float64), alignment)
     valid = recon.valid
     images = result.images(row)
+    # The true masks where the views have them; else the glass GHOST found (uploaded photos).
     masks = _objects(sequence)
+    if masks is None and result.masks is not None:
+        masks = np.stack(result.masks)
     return SceneCloud(
         name=row,
         title=f"{'GHOST' if row == 'ghost' else 'raw'}: {result.model}",

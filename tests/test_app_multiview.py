@@ -212,6 +212,12 @@ def test_uploaded_photos_reconstruct_without_poses(tab, picked):
     assert all(len(mv.layout.frustums[n]) == 4 for n in ("raw", "ghost"))
     assert "No ground truth" in mv.panel.metrics.content
     _assert_in_view(tab.client.camera, mv.layout.view_points())
+    # Without true masks the objects are the glass GHOST found: "Focus on glass" frames it in both clouds.
+    assert len(result.masks) == 4 and all(m.shape == (192, 256) for m in result.masks)
+    for name in ("raw", "ghost"):
+        assert mv.clouds[name].objects is not None and mv.clouds[name].objects.any()
+    tab.focus_glass()
+    _assert_in_view(tab.client.camera, mv.layout.glass_points())
 
 
 def test_without_pycolmap_uploads_say_how_to_install_it(tab, monkeypatch):
@@ -266,7 +272,7 @@ def test_too_few_views_and_unplaceable_photos_are_reported(tab, picked):
         _add(tab, f"noise{i}.png", _png(rng.integers(0, 256, (96, 128, 3), dtype=np.uint8)))
     _press(tab, mv.on_reconstruct)
     assert _last(tab).title == "Cannot reconstruct" and _last(tab).color == "red"
-    assert "the raw views: COLMAP could not reconstruct these photos" in _last(tab).body, _last(tab).body
+    assert "placing the photos: COLMAP could not reconstruct these photos" in _last(tab).body, _last(tab).body
     assert mv.result is shown and mv.layout is not None and mv.active
     assert mv.panel.progress.value == 0.0
 

@@ -133,6 +133,16 @@ def test_the_sweep_finds_each_views_depth_scale(sequence):
     assert np.allclose(found, factors, rtol=0.03)
 
 
+def test_the_sweep_survives_views_whose_points_leave_every_neighbour(sequence):
+    """Cameras far off (a bad structure from motion): no factor puts a point in view 0's neighbours, so
+    every factor costs the same and the view keeps its scale, instead of the sweep failing."""
+    poses = sequence.poses.copy()
+    poses[1:3, :3, 3] += [0.0, 0.0, -50.0]  # views 1 and 2 50 m behind everything view 0 sees
+    views, depths = [v.rgb for v in sequence.views[:3]], [v.depth for v in sequence.views[:3]]
+    found = sweep_scales(views, depths, sequence.K[:3], poses[:3])
+    assert found[0] == 1.0 and np.all(np.isfinite(found))
+
+
 def test_fusion_at_known_poses_repairs_each_views_scale(sequence, tmp_path):
     """Depth off by a different factor in every view, fused at the true poses: with the sweep the objects
     come back to within millimetres; each view keeping its own scale leaves them centimetres off."""
@@ -155,18 +165,47 @@ def test_fusion_at_known_poses_repairs_each_views_scale(sequence, tmp_path):
     assert cd[True] < 0.004 < cd[False]
 
 
-def test_photos_without_poses_get_colmaps_cameras_in_metres(sequence, tmp_path):
+@pytest.mark.parametrize(
+    ("mapper", "view_scale"), [("auto", True), ("auto", False), ("global", True)], ids=["auto", "no-sweep", "global"]
+)
+def test_photos_without_poses_get_colmaps_cameras_in_metres(sequence, tmp_path, mapper, view_scale):
     pytest.importorskip("pycolmap")
     _write_depths(tmp_path, sequence, np.ones(len(sequence)))
-    model = get_recon_model("tsdf", depth=get_depth_model(f"file:{tmp_path}"))
+    depth_model = get_depth_model(f"file:{tmp_path}")
+    model = get_recon_model("tsdf", depth=depth_model, mapper=mapper, view_scale=view_scale)
     reconstruction = model.reconstruct(
         [v.rgb for v in sequence.views], K=sequence.K, keys=[f"{v.name}/raw" for v in sequence.views]
     )
     found, true = reconstruction.camera_centres(), sequence.camera_centres()
     similarity = geometry.umeyama(found, true)
-    assert similarity.scale == pytest.approx(1.0, rel=0.05)  # metres from the depth model
+    assert similarity.scale == pytest.approx(1.0, rel=0.05)  # metres from the depth model, with or without the sweep
     assert np.max(np.linalg.norm(similarity.apply(found) - true, axis=1)) < 0.005
     assert np.allclose(camera_centres(reconstruction.poses), found)
+
+
+def test_cameras_estimated_beforehand_are_the_ones_fused(sequence, tmp_path):
+    """The app runs COLMAP while GHOST runs and hands its cameras over: the fusion takes them as they are,
+    in metres (one scale for the whole set), instead of running COLMAP again."""
+    pytest.importorskip("pycolmap")
+    from ghost.recon.colmap import CameraEstimate, estimate_cameras
+
+    views = [v.rgb for v in sequence.views]
+    estimate = estimate_cameras(views, sequence.K)
+    # Cameras COLMAP would never find (each centre moved 2 cm along its x axis): the fusion must use these.
+    moved = estimate.poses.copy()
+    moved[:, 0, 3] += 0.02 * np.median(np.linalg.norm(camera_centres(estimate.poses), axis=1))
+    cameras = CameraEstimate(estimate.K, moved, estimate.observations)
+    _write_depths(tmp_path, sequence, np.ones(len(sequence)))
+    model = get_recon_model("tsdf", depth=get_depth_model(f"file:{tmp_path}"), view_scale=False)
+    reconstruction = model.reconstruct(views, keys=[f"{v.name}/raw" for v in sequence.views], cameras=cameras)
+    assert np.allclose(reconstruction.K, estimate.K)
+    assert np.allclose(reconstruction.poses[:, :3, :3], moved[:, :3, :3])
+    scales = np.linalg.norm(reconstruction.poses[:, :3, 3], axis=1) / np.linalg.norm(moved[:, :3, 3], axis=1)
+    assert np.allclose(scales, scales[0], rtol=1e-6)  # one scale for all the cameras, in metres:
+    span = np.linalg.norm(np.ptp(camera_centres(estimate.poses), axis=0))
+    assert scales[0] * span == pytest.approx(np.linalg.norm(np.ptp(sequence.camera_centres(), axis=0)), rel=0.05)
+    with pytest.raises(ValueError, match="cameras are for 12 views, not 11"):
+        model.reconstruct(views[:11], cameras=cameras)
 
 
 # --- ghost eval-recon ---------------------------------------------------------------------------

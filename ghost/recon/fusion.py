@@ -15,6 +15,7 @@ the median ratio of the depth model's depth to COLMAP's sparse points.
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -23,6 +24,8 @@ import numpy as np
 from ghost import geometry
 from ghost.downstream.base import DepthModel
 from ghost.recon.base import Reconstruction, check_views
+from ghost.recon.colmap import MAPPERS, CameraEstimate, estimate_cameras, metric_scale
+from ghost.recon.scale import sweep_scales
 
 
 @dataclass(frozen=True)
@@ -55,12 +58,17 @@ class DepthFusion:
         depth: the depth model, or a registry spec (default ``mono-lite``, the embedded one).
         poses: "given" (the caller's; an error without them), "colmap" (always estimate), or "auto"
             (the caller's when given, else COLMAP's).
+        mapper: COLMAP's mapper for photos without poses (``colmap.estimate_cameras``).
         settings: ``FusionSettings`` fields by name (``voxel=0.004``, ``truncation=4``, ...).
     """
 
-    def __init__(self, depth: DepthModel | str = "mono-lite", *, poses: str = "auto", **settings: float) -> None:
+    def __init__(
+        self, depth: DepthModel | str = "mono-lite", *, poses: str = "auto", mapper: str = "auto", **settings: float
+    ) -> None:
         if poses not in ("given", "colmap", "auto"):
             raise ValueError(f"poses must be 'given', 'colmap' or 'auto', not {poses!r}")
+        if mapper not in MAPPERS:
+            raise ValueError(f"mapper must be one of {', '.join(MAPPERS)}, not {mapper!r}")
         if isinstance(depth, str):
             from ghost.downstream import get_depth_model
 
@@ -68,6 +76,7 @@ class DepthFusion:
         self.depth_model = depth
         self.settings = FusionSettings(**settings)
         self.poses = poses
+        self.mapper = mapper
         self.name = f"{getattr(depth, 'name', type(depth).__name__)}+tsdf"
 
     def reconstruct(
@@ -77,27 +86,50 @@ class DepthFusion:
         K: np.ndarray | None = None,
         poses: np.ndarray | None = None,
         keys: Sequence[str] | None = None,
+        cameras: CameraEstimate | None = None,
     ) -> Reconstruction:
+        """As ``ReconstructionModel.reconstruct``; ``cameras``: COLMAP's cameras of these views, when the
+        caller estimated them already (``colmap.estimate_cameras``, e.g. while GHOST ran), in place of
+        ``K`` and ``poses``."""
         views = check_views(views, K, poses)
         keys = list(keys) if keys is not None else [f"{i:03d}" for i in range(len(views))]
-        estimate = None
-        if poses is None or self.poses == "colmap":
+        estimate = cameras
+        if estimate is None and (poses is None or self.poses == "colmap"):
             if self.poses == "given":
                 raise ValueError("this reconstruction fuses views at known poses, and none were given")
-            from ghost.recon.colmap import estimate_cameras
-
-            estimate = estimate_cameras(views, K)
+            estimate = estimate_cameras(views, K, mapper=self.mapper)
+        if estimate is not None:
+            if len(estimate.poses) != len(views):
+                raise ValueError(f"COLMAP's cameras are for {len(estimate.poses)} views, not {len(views)}")
             K, poses = estimate.K, estimate.poses
         depths, estimated_K = self._predict(views, K, keys)
         if K is None:
             K = np.stack([estimated_K] * len(views))  # one camera filmed the sequence
         poses = np.asarray(poses, dtype=np.float64)
-        if self.settings.view_scale:
-            depths, poses = self._agree(views, depths, K, poses, estimate)
+        if estimate is not None:  # COLMAP's world is up to a scale: the depth model's median sets it
+            poses = poses.copy()
+            poses[:, :3, 3] *= metric_scale(estimate, depths)
+        if self.settings.view_scale:  # each view's depth to agree with the others at the poses
+            scales = sweep_scales(views, depths, K, poses)
+            depths = [depth * scale for depth, scale in zip(depths, scales, strict=True)]
         K = np.asarray(K, dtype=np.float64)
         surface = fuse(views, depths, K, poses, self.settings)
         points = raycast(surface, K, poses, views[0].shape[:2])
         return Reconstruction(points=points, poses=poses, K=K, metric=True, surface=surface)
+
+    def warm_up(self) -> None:
+        """Import open3d and pycolmap, and fuse and ray-cast a small flat wall once: together about 1.5 s that a
+        process otherwise pays on its first reconstruction (open3d's first fusion sets up its kernels), and
+        a server pays at start instead."""
+        with contextlib.suppress(ImportError):  # without it only photos without poses fail, and say why
+            import pycolmap  # noqa: F401
+        h, w = 24, 32
+        K = np.stack([geometry.intrinsics_from_fov(w, h, np.radians(60))] * 2)
+        poses = np.stack([np.eye(4)] * 2)
+        poses[1, 0, 3] = 0.05
+        views = [np.full((h, w, 3), 0.5, np.float32)] * 2
+        surface = fuse(views, [np.ones((h, w), np.float32)] * 2, K, poses, self.settings)
+        raycast(surface, K, poses, (h, w))
 
     def _predict(
         self, views: list[np.ndarray], K: np.ndarray | None, keys: list[str]
@@ -114,22 +146,6 @@ class DepthFusion:
                 estimated_K = prediction.K
             depths.append(prediction.depth)
         return depths, estimated_K
-
-    def _agree(self, views, depths, K, poses, estimate):
-        """Depths (and COLMAP's poses) rescaled so that the views agree at their poses (``scale.sweep_scales``).
-
-        Known poses are metric, so each view's depth takes its own factor. COLMAP's are not: its world
-        first takes the depth model's median scale (``colmap.metric_scale``), then each view its own.
-        """
-        from ghost.recon.scale import sweep_scales
-
-        if estimate is not None:
-            from ghost.recon.colmap import metric_scale
-
-            poses = poses.copy()
-            poses[:, :3, 3] *= metric_scale(estimate, depths)
-        scales = sweep_scales(views, depths, K, poses)
-        return [depth * scale for depth, scale in zip(depths, scales, strict=True)], poses
 
 
 def fuse(
