@@ -283,6 +283,11 @@ def add_eval_recon_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--icp-threshold", type=float, default=0.02,
                         help="ICP pairs points within this many metres once aligned (default 0.02)")  # fmt: skip
     parser.add_argument("--limit", type=int, help="score only the first N sequences")
+    parser.add_argument(
+        "--cameras", choices=("given", "colmap"), default="given",
+        help="given: the sequences' own K and poses; colmap: as for photos uploaded to the app, COLMAP's cameras "
+        "of the raw photos (focal length included), and every row fused at them (tsdf only)",
+    )  # fmt: skip
     parser.add_argument("--out", type=Path, required=True, help="output folder: summary.*, sequences.csv, figure.png")
 
 
@@ -297,7 +302,7 @@ def run_eval_recon_command(args: argparse.Namespace) -> int:
         pipeline = GhostPipeline.from_pretrained(args.weights if args.weights is not None else default_weights_dir())
         summary = evaluate_reconstruction(
             args.data, model, pipeline, args.out,
-            threshold=args.threshold, icp_threshold=args.icp_threshold, limit=args.limit,
+            threshold=args.threshold, icp_threshold=args.icp_threshold, limit=args.limit, cameras=args.cameras,
         )  # fmt: skip
     except (FileNotFoundError, ValueError) as error:
         print(f"ghost eval-recon: {error}", file=sys.stderr)

@@ -212,6 +212,31 @@ def test_cameras_estimated_beforehand_are_the_ones_fused(sequence, tmp_path):
 
 
 @pytest.mark.slow
+def test_eval_recon_with_colmaps_cameras_fuses_every_row_at_the_photos_cameras(sequence, tmp_path):
+    """``--cameras colmap``: the photos placed as uploads are (no K, no poses), GHOST's views at those
+    cameras, both scored against the truth."""
+    pytest.importorskip("pycolmap")
+    from ghost.pipeline import GhostPipeline
+    from ghost.recon.evaluate import evaluate_reconstruction, evaluate_sequence
+
+    model = get_recon_model("tsdf")
+    scored, reconstructions = evaluate_sequence(sequence, model, GhostPipeline.from_pretrained(), cameras="colmap")
+    (raw, raw_alignment), (ghost, _) = reconstructions["raw"], reconstructions["ghost"]
+    assert np.array_equal(ghost.poses, raw.poses) and np.array_equal(ghost.K, raw.K)
+    assert not np.allclose(raw.poses, sequence.poses, atol=1e-3)  # COLMAP's cameras, not the given ones
+    assert raw.K[0, 0, 0] == pytest.approx(sequence.K[0, 0, 0], rel=0.1)  # its focal length, within 10 %
+    assert raw_alignment.scale == pytest.approx(1.0, rel=0.3)  # in metres, from mono-lite's depth
+    for row in ("raw", "ghost"):
+        assert 0 < scored[row]["objects_cd"] < 0.1, row
+
+    class FeedForward:  # a model that places the views itself
+        name = "feed-forward"
+
+    with pytest.raises(ValueError, match="it needs tsdf, not feed-forward"):
+        evaluate_reconstruction([sequence], FeedForward(), None, tmp_path, cameras="colmap")
+
+
+@pytest.mark.slow
 def test_eval_recon_writes_table_4_for_raw_and_ghost(tmp_path):
     out = tmp_path / "eval"
     run = subprocess.run(

@@ -3,8 +3,8 @@
 For each sequence (``ghost.data.sequence``) the model reconstructs the raw views (row ``raw``), the
 views GHOST repainted (``ghost``) and, where the sequence has them, the painted twins (``opaque``, an
 upper bound). Each reconstruction is aligned to the ground truth as the paper does: the Sim(3) of its
-camera centres onto the true ones (Umeyama), then ICP of its scene points onto the true scene with
-scale (``geometry.align_reconstruction``). Then accuracy, completeness, Chamfer distance, normal
+camera centres onto the true ones (Umeyama), then rigid ICP of its scene points onto the true scene
+(``geometry.align_reconstruction``). Then accuracy, completeness, Chamfer distance, normal
 distance and F-score (``metrics.reconstruction_metrics``) are computed in two regions:
 
 * ``objects``: the points of the pixels inside the ground-truth masks, against the true surface those
@@ -14,6 +14,9 @@ distance and F-score (``metrics.reconstruction_metrics``) are computed in two re
 Both clouds are thinned to one point per ``sample_voxel`` (2 mm) first, so that a surface counts by its
 area and not by how many views saw it. Distances are in metres; summary.md prints them as the paper
 does (Acc, Comp and CD x 100, ND / 10). The summary is the mean over sequences.
+
+With ``cameras="colmap"`` the sequences' poses are used for scoring only: the photos are placed by
+COLMAP, as photos uploaded to the app are, and every row is fused at those cameras.
 
 Files written to ``out``: sequences.csv (one line per sequence and row, with the alignment's scale,
 or one line with the error of a failed sequence), summary.json (row -> metrics; NaN as null),
@@ -37,8 +40,11 @@ from ghost.data.sequence import Sequence as ViewSequence
 from ghost.data.sequence import open_sequences, view_region
 from ghost.eval_files import csv_text, mean_metrics
 from ghost.recon.base import Reconstruction, ReconstructionModel
+from ghost.recon.colmap import estimate_cameras
+from ghost.recon.fusion import DepthFusion
 
 ROW_ORDER = ("raw", "ghost", "opaque")
+CAMERA_SOURCES = ("given", "colmap")
 LABELS = {"raw": "{model}", "ghost": "{model} + GHOST", "opaque": "{model} on the painted objects (upper bound)"}
 REGIONS = ("objects", "scene")
 METRIC_COLUMNS = tuple(f"{region}_{key}" for region in REGIONS for key in metrics.RECONSTRUCTION_KEYS)
@@ -58,6 +64,7 @@ def evaluate_reconstruction(
     icp_threshold: float = 0.02,
     sample_voxel: float = 0.002,
     limit: int | None = None,
+    cameras: str = "given",
     figure: bool = True,
     progress: bool = True,
 ) -> dict[str, dict[str, float]]:
@@ -72,7 +79,14 @@ def evaluate_reconstruction(
         icp_threshold: ICP pairs points closer than this once aligned (metres).
         sample_voxel: both clouds keep one point per voxel of this edge before scoring (metres).
         limit: score only the first ``limit`` sequences.
+        cameras: "given" (each sequence's K and poses) or "colmap": the views of uploaded photos in the app,
+            COLMAP's cameras of the raw photos, estimated once without K, and every row fused at them
+            (``DepthFusion`` only: GHOST's and the painted views keep the photos' cameras).
     """
+    if cameras not in CAMERA_SOURCES:
+        raise ValueError(f"cameras must be one of {', '.join(CAMERA_SOURCES)}, not {cameras!r}")
+    if cameras == "colmap" and not isinstance(model, DepthFusion):
+        raise ValueError(f"cameras 'colmap' fuses views at COLMAP's cameras: it needs tsdf, not {model.name}")
     from tqdm import tqdm
 
     sequences = open_sequences(data) if isinstance(data, (str, Path)) else data
@@ -80,7 +94,7 @@ def evaluate_reconstruction(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     name = getattr(model, "name", type(model).__name__)
-    options = dict(threshold=threshold, icp_threshold=icp_threshold, sample_voxel=sample_voxel)
+    options = dict(threshold=threshold, icp_threshold=icp_threshold, sample_voxel=sample_voxel, cameras=cameras)
     lines: list[dict[str, Any]] = []
     drawn = False
     for index in tqdm(range(count), desc="ghost eval-recon", unit="sequence", disable=not progress, file=sys.stderr):
@@ -122,9 +136,12 @@ def evaluate_sequence(
     sequence: ViewSequence,
     model: ReconstructionModel,
     pipeline: Pipeline | None,
+    *,
+    cameras: str = "given",
     **options: float,
 ) -> tuple[dict[str, dict[str, float]], dict[str, tuple[Reconstruction, geometry.Similarity]]]:
-    """One sequence: {row: its metrics} and {row: (its reconstruction, the alignment onto the truth)}."""
+    """One sequence: {row: its metrics} and {row: (its reconstruction, the alignment onto the truth)};
+    ``cameras`` as for ``evaluate_reconstruction``."""
     missing = [f for f in ("rgb", "depth", "mask", "K") if any(getattr(v, f) is None for v in sequence.views)]
     if missing or sequence.poses is None:
         what = ", ".join(missing + ([] if sequence.poses is not None else ["poses"]))
@@ -136,9 +153,14 @@ def evaluate_sequence(
         inputs["opaque"] = [view.opaque_rgb for view in sequence.views]
     truth = {region: sequence.world_points(region=region) for region in REGIONS}
     scored, reconstructions = {}, {}
+    at = {"K": sequence.K, "poses": sequence.poses}
+    if cameras == "colmap":
+        at = {"cameras": estimate_cameras(inputs["raw"], mapper=model.mapper)}
     for row, views in inputs.items():
         keys = [f"{view.name}/{row}" for view in sequence.views]
-        reconstruction = model.reconstruct(views, K=sequence.K, poses=sequence.poses, keys=keys)
+        reconstruction = model.reconstruct(views, keys=keys, **at)
+        if cameras == "colmap":  # the photos' cameras, in the metres the raw fusion gave them
+            at = {"K": reconstruction.K, "poses": reconstruction.poses}
         if reconstruction.points.shape[1:3] != sequence.size:
             raise ValueError(f"{model.name} returned {reconstruction.points.shape[1:3]} views for {sequence.size}")
         scored[row], alignment = score_reconstruction(reconstruction, sequence, truth, **options)
