@@ -216,12 +216,12 @@ def raycast(surface, K: np.ndarray, poses: np.ndarray, size: tuple[int, int]) ->
     )
     v, u = np.mgrid[0:h, 0:w]
     pixels = np.stack([u, v, np.ones_like(u)], axis=-1).reshape(-1, 3).astype(np.float64)
-    out = np.zeros((len(poses), h, w, 3), dtype=np.float32)
-    for i, (k, pose, origin) in enumerate(zip(K, poses, geometry.camera_centres(poses), strict=True)):
-        directions = (pixels @ np.linalg.inv(k).T) @ pose[:3, :3]  # camera rays (z = 1) into the world frame
-        rays = np.concatenate([np.broadcast_to(origin, directions.shape), directions], axis=1).astype(np.float32)
-        hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-        seen = np.isfinite(hit)
-        points = origin + directions * np.where(seen, hit, 0)[:, None]
-        out[i] = np.where(seen[:, None], points, 0).reshape(h, w, 3)
+    # Camera rays (z = 1) into the world frame, all the views' in one call.
+    directions = np.stack([(pixels @ np.linalg.inv(k).T) @ pose[:3, :3] for k, pose in zip(K, poses, strict=True)])
+    origins = np.broadcast_to(geometry.camera_centres(poses)[:, None], directions.shape)
+    rays = np.concatenate([origins, directions], axis=-1).reshape(-1, 6).astype(np.float32)
+    hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().reshape(len(poses), -1, 1)
+    seen = np.isfinite(hit)
+    points = np.where(seen, origins + directions * np.where(seen, hit, 0), 0)
+    out = points.reshape(len(poses), h, w, 3).astype(np.float32)
     return out

@@ -23,6 +23,8 @@ import numpy as np
 
 from ghost import geometry
 
+ROW = 1024
+
 
 @dataclass(frozen=True)
 class ScaleSweep:
@@ -91,29 +93,48 @@ def sweep_scales(
 
 
 def _costs(factors: np.ndarray, view: tuple, images, K, poses, sweep: ScaleSweep) -> np.ndarray:
-    """The cost of each factor for one view: (its camera points, their colours, its pose, its neighbours)."""
+    """The cost of each factor for one view: (its camera points, their colours, its pose, its neighbours).
+
+    A factor's cost is the mean, over its points and the neighbours, of the truncated colour difference
+    between a point and the neighbour's pixel it lands on; a point out of the neighbour's sight costs the
+    truncation. All factors are scored at once. View i's point p scaled by f lands in view j at
+    K_j (R_ji f p + t_ji) = f a + b, with a = K_j R_ji p and b = K_j t_ji, so each factor costs one
+    multiply-add per point instead of a rigid transform.
+    """
     points, colours, pose, others = view
-    worlds = (geometry.camera_to_world(f * points, pose) for f in factors)
-    return np.array([_cost(world, colours, others, images, K, poses, sweep) for world in worlds])
-
-
-def _cost(world, colours, others, images, K, poses, sweep: ScaleSweep) -> float:
-    """Mean truncated colour difference of points ``world`` of colour ``colours`` in the views ``others``."""
-    import cv2
-
-    total, count = 0.0, 0
+    f = factors.astype(np.float32)[:, None]  # (F, 1)
+    cost = np.zeros((len(factors), len(points)), np.float32)
     for j in others:
         h, w = images[j].shape[:2]
-        camera = world @ poses[j][:3, :3].T + poses[j][:3, 3]
-        uv, z = geometry.project(camera, K[j])
-        inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1)
-        total += sweep.truncation * float(np.count_nonzero(~inside))
-        if inside.any():  # (cv2.remap refuses an empty map)
-            maps = uv[inside].astype(np.float32)
-            sampled = cv2.remap(images[j], maps[:, :1], maps[:, 1:], cv2.INTER_LINEAR).reshape(-1, 3)
-            total += float(np.minimum(np.abs(sampled - colours[inside]).mean(axis=1), sweep.truncation).sum())
-        count += len(world)
-    return total / max(count, 1)
+        relative = poses[j] @ geometry.invert_rigid(pose[None])[0]  # view i's camera to view j's
+        a = (points @ (K[j] @ relative[:3, :3]).T).astype(np.float32)  # (P, 3)
+        b = (K[j] @ relative[:3, 3]).astype(np.float32)  # (3,)
+        z = f * a[:, 2] + b[2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u, v = (f * a[:, 0] + b[0]) / z, (f * a[:, 1] + b[1]) / z
+        inside = (z > 0) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
+        difference = np.full(inside.shape, sweep.truncation, np.float32)
+        if inside.any():
+            sampled = _bilinear(images[j], np.stack([u[inside], v[inside]], axis=1))
+            seen = np.broadcast_to(colours, (len(factors), *colours.shape))[inside]
+            gap = np.abs(sampled - seen)
+            difference[inside] = np.minimum((gap[:, 0] + gap[:, 1] + gap[:, 2]) / 3, sweep.truncation)
+        cost += difference
+    return cost.sum(axis=1, dtype=np.float64) / (len(others) * len(points))
+
+
+def _bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """(M, 3) colours of ``image`` at the pixels ``uv`` (M, 2), all inside it, interpolated bilinearly.
+
+    cv2.remap does it, but takes maps of fewer than 32767 rows: the points go in as rows of ``ROW``.
+    """
+    import cv2
+
+    count = len(uv)
+    maps = np.zeros((-(-count // ROW) * ROW, 2), np.float32)
+    maps[:count] = uv
+    maps = maps.reshape(-1, ROW, 2)
+    return cv2.remap(image, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR).reshape(-1, 3)[:count]
 
 
 def _refined_minimum(costs: np.ndarray, factors: np.ndarray) -> float:
