@@ -245,13 +245,16 @@ class SamePadConv2d(nn.Conv2d):
     def __init__(
         self, c_in: int, c_out: int, kernel: int, stride: int = 1, groups: int = 1, *, tf_same: bool = True
     ) -> None:
+        # At stride 1 (odd kernels) TF pads (k - 1) / 2 on every side, as the convolution's own padding does.
+        symmetric = not tf_same or (stride == 1 and kernel % 2 == 1)
         super().__init__(
-            c_in, c_out, kernel, stride=stride, groups=groups, bias=False, padding=0 if tf_same else kernel // 2
+            c_in, c_out, kernel, stride=stride, groups=groups, bias=False, padding=kernel // 2 if symmetric else 0
         )
         self.tf_same = tf_same
+        self.pads_itself = not symmetric
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self.tf_same:
+        if self.pads_itself:
             pads = []
             for size, k, s in zip(reversed(x.shape[-2:]), reversed(self.kernel_size), reversed(self.stride)):
                 total = max((-(-size // s) - 1) * s + k - size, 0)
@@ -259,6 +262,11 @@ class SamePadConv2d(nn.Conv2d):
             if any(pads):
                 x = nn.functional.pad(x, pads)
         return super().forward(x)
+
+
+def _relu6(x: torch.Tensor) -> torch.Tensor:
+    """ReLU6 as hardtanh(0, 6), the same function: torch's relu6 takes a slower path on channels-last maps."""
+    return nn.functional.hardtanh(x, 0.0, 6.0)
 
 
 def _batch_norm(channels: int) -> nn.BatchNorm2d:

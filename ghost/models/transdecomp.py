@@ -83,8 +83,9 @@ class TransDecompConfig:
 class GatedConv2d(nn.Module):
     """Gated convolution (Yu et al. 2019), Sec. 3.3 Eq. 6: Y = ELU(W_f * X) . sigmoid(W_g * X).
 
-    W_f and W_g are computed by one convolution with twice the output channels and split, which is
-    the same function as two convolutions and one call instead of two.
+    W_f and W_g are the two halves of one convolution's weights (``conv``, twice the output channels),
+    applied as two convolutions: each output is then dense in memory, so ELU and the sigmoid run on
+    their fast path; the halves of one channels-last output are strided and ran several times slower.
     """
 
     def __init__(self, c_in: int, c_out: int, kernel_size: int = 3, stride: int = 1, dilation: int = 1) -> None:
@@ -93,7 +94,11 @@ class GatedConv2d(nn.Module):
         self.conv = nn.Conv2d(c_in, 2 * c_out, kernel_size, stride=stride, padding=padding, dilation=dilation)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        feature, gate = self.conv(x).chunk(2, dim=1)
+        conv, half = self.conv, self.conv.out_channels // 2
+        feature, gate = (
+            F.conv2d(x, weight, bias, conv.stride, conv.padding, conv.dilation)
+            for weight, bias in zip(conv.weight.split(half), conv.bias.split(half), strict=True)
+        )
         return F.elu(feature) * torch.sigmoid(gate)
 
 
