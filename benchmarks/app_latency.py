@@ -16,12 +16,13 @@
 5. ``--multiview`` measures the Multi-view tab instead: the bundled 12-view 256x192 sequence, once
    picked ("Load sequence") and once uploaded photo by photo ("Add view"), from the click (the first
    upload) to both reconstructions in the scene (the server's log: queued and flushed to the tab's
-   websocket), split by step. It runs twice: through a websocket client that draws nothing (the
-   server's own latency), then in headless Chromium, whose software WebGL redraws the scene
-   continuously and so takes about one of the two cores meanwhile. Then, in this process, where each
-   reconstruction's time goes (depth model, scale sweep, TSDF fusion, ray casting: a cProfile of
-   ``reconstruct``) and what scoring costs.
-   With ``--screenshots DIR`` it saves app-multiview.png.
+   websocket), split by step. Uploaded photos have no poses: COLMAP places them on its own thread while
+   GHOST runs, and "COLMAP after GHOST" is how long the run then still waited for it. It runs twice:
+   through a websocket client that draws nothing (the server's own latency), then in headless
+   Chromium, whose software WebGL redraws the scene continuously and so takes about one of the two
+   cores meanwhile. Then, in this process, where each reconstruction's time goes (depth model, scale
+   sweep, TSDF fusion, ray casting: a cProfile of ``reconstruct``) and what scoring costs. With
+   ``--screenshots DIR`` it saves app-multiview.png.
 
     python benchmarks/app_latency.py [--repeats 5] [--tabs 5] [--json PATH] [--screenshots docs] [--multiview]
 
@@ -418,15 +419,16 @@ def multiview_benchmark(args: argparse.Namespace) -> int:
     breakdown = _recon_breakdown()
     print(f"models: {MODELS}; reconstruction: mono-lite+tsdf (the default); 12 views at 256x192; "
           f"load average {load:.1f} at the start")  # fmt: skip
-    print("| client | input | input loaded | GHOST, 12 views | raw reconstruction | GHOST reconstruction | draw | "
-          "**both in the scene** | scoring + aligned draw | total |")  # fmt: skip
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("| client | input | input loaded | GHOST, 12 views | COLMAP after GHOST | raw reconstruction | "
+          "GHOST reconstruction | draw | **both in the scene** | scoring + aligned draw | total |")  # fmt: skip
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for client, client_rows in rows.items():
         for row in client_rows:
             t = row["timings"]
             ghost = sum(v for k, v in t.items() if k.startswith("ghost_"))
             after = t.get("score", 0.0) + t.get("draw_aligned", 0.0)
-            cells = [client, row["input"], f"{row['loaded_s']:.1f}", f"{ghost:.1f}", f"{t['recon_raw']:.1f}",
+            colmap = f"{t['colmap_wait']:.1f}" if "colmap_wait" in t else "–"
+            cells = [client, row["input"], f"{row['loaded_s']:.1f}", f"{ghost:.1f}", colmap, f"{t['recon_raw']:.1f}",
                      f"{t['recon_ghost']:.1f}", f"{t['draw']:.2f}", f"**{row['to_scene_s']:.1f}**", f"{after:.1f}",
                      f"{row['loaded_s'] + t['total']:.1f}"]  # fmt: skip
             print("| " + " | ".join(cells) + " |")
