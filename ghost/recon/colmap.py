@@ -1,12 +1,13 @@
 """Cameras for photos that come without them: COLMAP's incremental structure from motion (``pycolmap``).
 
 ``pycolmap`` (PyPI wheels, BSD licence), the project's Python bindings of COLMAP. SIFT features, exhaustive
-matching and incremental mapping with one shared pinhole camera, as one phone or one RGB-D camera
-filmed the views. When the incremental mapper leaves views out (it grows the model from one pair and
-drops a view it cannot attach), the same matches go to COLMAP's global mapper (GLOMAP), which solves
-for all the rotations, then all the positions, at once, and often places those views too; the model
-that places more views is kept. When K is known it is held fixed; else COLMAP estimates the focal
-length. Both mappers run with a fixed seed, so the same photos give the same cameras.
+matching and incremental mapping with one shared pinhole camera (square pixels when K is unknown),
+as one phone or one RGB-D camera filmed the views. When the incremental mapper leaves views out (it
+grows the model from one pair and drops a view it cannot attach), the same matches go to COLMAP's
+global mapper (GLOMAP), which solves for all the rotations, then all the positions, at once, and often
+places those views too; the model that places more views is kept. When K is known it is held fixed;
+else COLMAP estimates the focal length. Both mappers are seeded, but multi-threaded: the cameras of
+the same photos still move a little between runs, and a borderline view may be placed or not.
 
 COLMAP's frame is up to a scale: ``CameraEstimate.observations`` keep, for every view, the pixels
 where its sparse 3D points land and their depth in that frame, so that a metric depth model can set
@@ -68,7 +69,9 @@ def estimate_cameras(
             bgr = (np.clip(view, 0, 1) * 255).round().astype(np.uint8)[..., ::-1]
             cv2.imwrite(str(images / name), bgr)
         reader = pycolmap.ImageReaderOptions()
-        reader.camera_model = "PINHOLE"
+        # Unknown, the camera has square pixels (one focal length): a separate fx and fy is one unknown more,
+        # which the mappers let drift apart by up to 2x on a few views. Known, it is kept as it is.
+        reader.camera_model = "SIMPLE_PINHOLE" if K is None else "PINHOLE"
         if K is not None:  # one known camera: COLMAP keeps it
             k = np.asarray(K, dtype=np.float64)[0]
             reader.camera_params = f"{k[0, 0]},{k[1, 1]},{k[0, 2] + 0.5},{k[1, 2] + 0.5}"
