@@ -320,7 +320,7 @@ def test_assembling_the_shipped_weights_directory_reproduces_it(tmp_path):
         tmp_path,
         fp16=True,
         mask_size=tuple(shipped["mask_size"]),
-        mirror_mask=shipped["mirror_mask"],
+        mirror_mask=shipped.get("mirror_mask", False),
         mask_threshold=shipped["mask_threshold"],
     )
     assert json.loads((tmp_path / "manifest.json").read_text()) == shipped
