@@ -381,6 +381,7 @@ def _recon_breakdown() -> dict[str, dict[str, float]]:
 
     engine = Engine.load(None, "mono-lite")
     model = DepthFusion(engine.depth_model)
+    model.warm_up()  # as the app does at start
     sequence = read_sequence(SEQUENCE)
     rows = {"raw": [v.rgb for v in sequence.views]}
     start = time.perf_counter()
