@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -26,6 +26,8 @@ from ghost.downstream.base import DepthModel
 from ghost.recon.base import Reconstruction, check_views
 from ghost.recon.colmap import MAPPERS, CameraEstimate, estimate_cameras, metric_scale
 from ghost.recon.scale import sweep_scales
+
+WARM_UP_BLOCKS = 256
 
 
 @dataclass(frozen=True)
@@ -128,7 +130,8 @@ class DepthFusion:
         poses = np.stack([np.eye(4)] * 2)
         poses[1, 0, 3] = 0.05
         views = [np.full((h, w, 3), 0.5, np.float32)] * 2
-        surface = fuse(views, [np.ones((h, w), np.float32)] * 2, K, poses, self.settings)
+        small = replace(self.settings, blocks=WARM_UP_BLOCKS)  # (the default grid holds 200 MB)
+        surface = fuse(views, [np.ones((h, w), np.float32)] * 2, K, poses, small)
         raycast(surface, K, poses, (h, w))
 
     def _predict(
