@@ -120,9 +120,9 @@ class DepthFusion:
         return Reconstruction(points=points, poses=poses, K=K, metric=True, surface=surface)
 
     def warm_up(self) -> None:
-        """Import open3d and pycolmap, and fuse and ray-cast a small flat wall once: together about 1.5 s that a
-        process otherwise pays on its first reconstruction (open3d's first fusion sets up its kernels), and
-        a server pays at start instead."""
+        """Import open3d and pycolmap, and fuse and ray-cast a small flat wall once: about 2 s that a process
+        otherwise pays on its first reconstruction (open3d's first fusion sets up its kernels), and a
+        server pays at start instead."""
         with contextlib.suppress(ImportError):  # without it only photos without poses fail, and say why
             import pycolmap  # noqa: F401
         h, w = 24, 32
