@@ -1,4 +1,4 @@
-"""Cameras for photos that come without them: COLMAP's incremental structure from motion (``pycolmap``).
+"""Cameras for photos that come without them: COLMAP's structure from motion (``pycolmap``).
 
 ``pycolmap`` (PyPI wheels, BSD licence), the project's Python bindings of COLMAP. SIFT features, exhaustive
 matching and incremental mapping with one shared pinhole camera (square pixels when K is unknown),
