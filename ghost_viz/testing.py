@@ -14,6 +14,7 @@ import subprocess
 import sys
 import time
 import urllib.request
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import SimpleNamespace
@@ -62,6 +63,33 @@ CANVAS_SIGNATURE_JS = (
   return sum;
 }"""
 )
+
+
+@contextlib.contextmanager
+def chromium_page(profile: Path, *, viewport: tuple[int, int], timeout: float) -> Iterator[Any]:
+    """A Playwright page of the system's headless Chromium (``CHROMIUM_FLAGS``) in its own profile folder,
+    ``viewport`` (width, height) CSS pixels, every wait bounded by ``timeout`` seconds; it accepts the
+    app's downloads (its exports)."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        context = p.chromium.launch_persistent_context(
+            str(profile), executable_path=CHROMIUM, headless=True, args=CHROMIUM_FLAGS,
+            viewport={"width": viewport[0], "height": viewport[1]}, accept_downloads=True,
+        )  # fmt: skip
+        context.set_default_timeout(timeout * 1000)
+        try:
+            yield context.pages[0] if context.pages else context.new_page()
+        finally:
+            context.close()
+
+
+def wait_until(predicate: Callable[[], object], what: str, timeout: float) -> None:
+    """Poll ``predicate`` every 0.2 s until it holds; an AssertionError naming ``what`` after ``timeout`` s."""
+    deadline = time.time() + timeout
+    while not predicate():
+        assert time.time() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.2)
 
 
 def close_webgl_warning(page) -> None:

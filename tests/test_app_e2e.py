@@ -12,20 +12,19 @@ import re
 import shutil
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from ghost_viz.testing import CANVAS_DRAWN_JS, CHROMIUM, CHROMIUM_FLAGS, random_engine, wait_http
+from ghost_viz.testing import CANVAS_DRAWN_JS, CHROMIUM, chromium_page, random_engine, wait_http, wait_until
 
 pytestmark = pytest.mark.slow
 if not Path(CHROMIUM).exists():
     pytest.skip(
         f"{CHROMIUM} is missing: install Debian's chromium (apt-get install -y chromium)", allow_module_level=True
     )
-from playwright.sync_api import sync_playwright  # noqa: E402 - a missing playwright is an error, not a skip
+import playwright.sync_api  # noqa: E402, F401 - a missing playwright is an error, not a skip
 
 PHOTO = "000000123-transparent-rgb-img.jpg"
 TIMEOUT = 180.0  # seconds; two shared cores can be very busy
@@ -47,24 +46,12 @@ def app(tmp_path_factory, cleargrasp_real_dir):
 
 @pytest.fixture
 def page(tmp_path):
-    with sync_playwright() as p:
-        context = p.chromium.launch_persistent_context(
-            str(tmp_path / "profile"),
-            executable_path=CHROMIUM,
-            headless=True,
-            args=CHROMIUM_FLAGS,
-            viewport={"width": 1400, "height": 900},
-        )
-        context.set_default_timeout(TIMEOUT * 1000)
-        yield context.pages[0] if context.pages else context.new_page()
-        context.close()
+    with chromium_page(tmp_path / "profile", viewport=(1400, 900), timeout=TIMEOUT) as page:
+        yield page
 
 
 def _wait(predicate, what: str, timeout: float = TIMEOUT) -> None:
-    deadline = time.time() + timeout
-    while not predicate():
-        assert time.time() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.2)
+    wait_until(predicate, what, timeout)
 
 
 def _rows(printed: str, entity: str) -> int:

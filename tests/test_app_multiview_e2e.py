@@ -9,7 +9,6 @@ this machine, the bundled sequence (which has its cameras) is picked instead.
 from __future__ import annotations
 
 import os
-import time
 from pathlib import Path
 
 import numpy as np
@@ -20,10 +19,11 @@ from ghost_viz.testing import (
     CANVAS_DRAWN_JS,
     CANVAS_SIGNATURE_JS,
     CHROMIUM,
-    CHROMIUM_FLAGS,
+    chromium_page,
     close_webgl_warning,
     default_or_random_engine,
     wait_http,
+    wait_until,
 )
 
 pytestmark = pytest.mark.slow
@@ -31,7 +31,7 @@ if not Path(CHROMIUM).exists():
     pytest.skip(
         f"{CHROMIUM} is missing: install Debian's chromium (apt-get install -y chromium)", allow_module_level=True
     )
-from playwright.sync_api import sync_playwright  # noqa: E402 - a missing playwright is an error, not a skip
+import playwright.sync_api  # noqa: E402, F401 - a missing playwright is an error, not a skip
 
 PHOTOS = [sorted((BUNDLED_SEQUENCES / "scene-000" / "rgb-imgs").glob("*.jpg"))[i] for i in (0, 3, 6, 9)]
 TIMEOUT = 180.0
@@ -52,21 +52,12 @@ def app(tmp_path_factory):
 
 @pytest.fixture
 def page(tmp_path):
-    with sync_playwright() as p:
-        context = p.chromium.launch_persistent_context(
-            str(tmp_path / "profile"), executable_path=CHROMIUM, headless=True, args=CHROMIUM_FLAGS,
-            viewport={"width": 1200, "height": 800}, accept_downloads=True,
-        )  # fmt: skip
-        context.set_default_timeout(TIMEOUT * 1000)
-        yield context.pages[0] if context.pages else context.new_page()
-        context.close()
+    with chromium_page(tmp_path / "profile", viewport=(1200, 800), timeout=TIMEOUT) as page:
+        yield page
 
 
 def _wait(predicate, what: str, timeout: float = TIMEOUT) -> None:
-    deadline = time.time() + timeout
-    while not predicate():
-        assert time.time() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.2)
+    wait_until(predicate, what, timeout)
 
 
 def _reconstruct(page, mv) -> None:

@@ -93,8 +93,9 @@ def test_wrong_size_mask_and_missing_weights(weights, tmp_path):
     assert result.stderr.strip().count("\n") == 0 and "does not exist" in result.stderr
 
 
-def test_the_readme_python_example_runs_and_writes_the_glass_cloud(tmp_path, monkeypatch):
-    """The README's Python example, as a user would paste it, from the repository root."""
+def _run_readme_example(output: str, tmp_path, monkeypatch):
+    """The README's Python block that writes ``output``, run as a user would paste it from the repository
+    root, writing into ``tmp_path`` instead; the file it wrote, loaded by trimesh."""
     import re
     from pathlib import Path
 
@@ -102,24 +103,19 @@ def test_the_readme_python_example_runs_and_writes_the_glass_cloud(tmp_path, mon
 
     root = Path(__file__).resolve().parents[1]
     blocks = re.findall(r"```python\n(.*?)```", (root / "README.md").read_text(), flags=re.S)
-    (code,) = [block for block in blocks if '"glass.ply"' in block]
+    (code,) = [block for block in blocks if f'"{output}"' in block]
     monkeypatch.chdir(root)
-    exec(compile(code.replace('"glass.ply"', repr(str(tmp_path / "glass.ply"))), "README.md", "exec"), {})
-    cloud = trimesh.load(tmp_path / "glass.ply")
+    exec(compile(code.replace(f'"{output}"', repr(str(tmp_path / output))), "README.md", "exec"), {})
+    return trimesh.load(tmp_path / output)
+
+
+def test_the_readme_python_example_runs_and_writes_the_glass_cloud(tmp_path, monkeypatch):
+    """The README's Python example: the glass's point cloud of a bundled frame."""
+    cloud = _run_readme_example("glass.ply", tmp_path, monkeypatch)
     assert len(cloud.vertices) > 1000 and np.isfinite(cloud.vertices).all()
 
 
 def test_the_readme_multi_view_example_runs_and_writes_the_fused_surface(tmp_path, monkeypatch):
     """The README's multi-view example: GHOST on every view of the bundled sequence, then TSDF fusion."""
-    import re
-    from pathlib import Path
-
-    import trimesh
-
-    root = Path(__file__).resolve().parents[1]
-    blocks = re.findall(r"```python\n(.*?)```", (root / "README.md").read_text(), flags=re.S)
-    (code,) = [block for block in blocks if '"ghost.ply"' in block]
-    monkeypatch.chdir(root)
-    exec(compile(code.replace('"ghost.ply"', repr(str(tmp_path / "ghost.ply"))), "README.md", "exec"), {})
-    surface = trimesh.load(tmp_path / "ghost.ply")
+    surface = _run_readme_example("ghost.ply", tmp_path, monkeypatch)
     assert len(surface.faces) > 10_000 and np.isfinite(surface.vertices).all()
