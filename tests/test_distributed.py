@@ -20,6 +20,7 @@ import pytest
 import torch
 from conftest import REQUIRE_SHARED_DATA, SHARED_DATA
 
+from ghost.train.distributed import Ranks, backend_for, training_device
 from ghost.train.loop import read_checkpoint, train
 
 pytestmark = pytest.mark.slow
@@ -47,6 +48,10 @@ class LineTask:
         self.trainable = {"net": self.net}
         self.num_items = 16
         self.pause = pause
+
+    def to(self, device):
+        self.net.to(device)
+        self.x, self.y = self.x.to(device), self.y.to(device)
 
     def loss(self, indices, generator):
         time.sleep(self.pause)
@@ -88,6 +93,13 @@ def _finish(run: subprocess.Popen) -> None:
     assert run.returncode == 0, output[-3000:]
 
 
+def _line_task_module(script: Path):
+    spec = importlib.util.spec_from_file_location("line_task", script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def _weights(out: Path) -> dict[str, torch.Tensor]:
     scalars, tensors = read_checkpoint(out / "checkpoint")
     return {k: v for k, v in tensors.items() if k.startswith("model.")} | {"step": torch.tensor(scalars["step"])}
@@ -95,9 +107,7 @@ def _weights(out: Path) -> dict[str, torch.Tensor]:
 
 def test_two_processes_take_the_step_of_one_process_on_the_combined_batch(script, tmp_path):
     _finish(_torchrun(script, tmp_path / "two", 3))
-    spec = importlib.util.spec_from_file_location("line_task", script)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = _line_task_module(script)
     task = module.LineTask()
     train(task, module.config(3), tmp_path / "one", progress=False, log=lambda _: None)
     two, one = _weights(tmp_path / "two"), _weights(tmp_path / "one")
@@ -172,3 +182,38 @@ def test_eval_shards_under_torchrun_merge_to_one_run(tmp_path):
     assert one.returncode == 0
     for name in ("frames.csv", "stages.csv", "summary.json", "summary.md"):
         assert (tmp_path / "merged" / name).read_text() == (tmp_path / "one" / name).read_text(), name
+
+
+def test_the_backend_follows_the_device():
+    assert backend_for(torch.device("cpu")) == "gloo"
+    assert backend_for(torch.device("cuda", 1)) == "nccl"
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the CPU-only machine's answers")
+def test_without_cuda_auto_trains_on_the_cpu_and_cuda_is_refused_clearly(tmp_path, capsys):
+    assert training_device("auto") == torch.device("cpu") == training_device("cpu")
+    with pytest.raises(ValueError, match="sees no CUDA GPU"):
+        training_device("cuda")
+    with pytest.raises(ValueError, match="--device must be one of"):
+        training_device("tpu")
+    # The command says so before it reads any data.
+    from ghost.cli import main
+
+    code = main(["train", "transdino", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "run"),
+                 "--device", "cuda"])  # fmt: skip
+    assert code == 2 and "sees no CUDA GPU" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_a_gpu_run_takes_the_steps_of_a_cpu_run(script, tmp_path):
+    """On a GPU the loop draws the same batches and makes the same updates, within float error, and
+    its checkpoint holds CPU tensors."""
+    module = _line_task_module(script)
+    weights = {}
+    for device in ("cpu", "cuda"):
+        train(module.LineTask(), module.config(3), tmp_path / device, progress=False, log=lambda _: None,
+              ranks=Ranks(device=torch.device(device)))  # fmt: skip
+        weights[device] = _weights(tmp_path / device)
+    for key, value in weights["cpu"].items():
+        assert weights["cuda"][key].device.type == "cpu"
+        assert torch.allclose(weights["cuda"][key].float(), value.float(), atol=1e-5), key

@@ -61,6 +61,11 @@ class TrainBatch:
         values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         return TrainBatch(**{name: None if v is None else v[items] for name, v in values.items()})
 
+    def to(self, device: torch.device) -> TrainBatch:
+        """Every field on ``device`` (where the networks train)."""
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return TrainBatch(**{name: None if v is None else v.to(device) for name, v in values.items()})
+
 
 def augment_batch(
     batch: dict[str, torch.Tensor],

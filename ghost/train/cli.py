@@ -79,6 +79,8 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="continue from the last checkpoint of RUN_DIR (default: --out)")  # fmt: skip
     p.add_argument("--no-bf16", dest="bf16", action="store_false", help="train in fp32 (default: bf16 autocast)")
     p.add_argument("--threads", type=int, help="torch threads (default: torch's choice)")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
+                   help="where the networks train; auto: this process's GPU if there is one, else the CPU")  # fmt: skip
     p.add_argument("--cache", type=Path, default=DEFAULT_CACHE, help="decoded-dataset cache folder")
     p.add_argument("--val-limit", type=int, help="validate on the first N frames only")
     p.add_argument("--rerun", type=Path, help="also log the validation curves to this .rrd recording")
@@ -260,7 +262,7 @@ def _main_log(out: Path, main: bool):
 def cmd_train(args: argparse.Namespace) -> int:
     import torch
 
-    from ghost.train.distributed import barrier, join_from_environment, leave
+    from ghost.train.distributed import backend_for, barrier, join_from_environment, leave
     from ghost.train.loop import TrainConfig, train
 
     if args.threads:
@@ -271,12 +273,19 @@ def cmd_train(args: argparse.Namespace) -> int:
         args.out = args.resume
     if args.out is None:
         return _setup_error(ValueError("give the run's folder: --out DIR (or --resume DIR)"))
-    ranks = join_from_environment()  # under torchrun: this process's rank among WORLD_SIZE
+    try:
+        ranks = join_from_environment(args.device)  # under torchrun: this process's rank among WORLD_SIZE
+    except ValueError as error:
+        return _setup_error(error)
     args.out.mkdir(parents=True, exist_ok=True)
     log = _main_log(args.out, ranks.main)
     log("ghost train " + " ".join(sys.argv[3:] if sys.argv[1:3] == ["train", args.stage] else sys.argv[1:]))
     if ranks.world > 1:
-        log(f"{ranks.world} processes (torchrun), backend gloo; batch {args.batch_size} split over them")
+        log(
+            f"{ranks.world} processes (torchrun), backend {backend_for(ranks.device)}; "
+            f"batch {args.batch_size} split over them"
+        )
+    log(f"training on {ranks.device}" + (" (rank 0; each process on its own)" if ranks.world > 1 else ""))
     val_path = args.val or args.data[0].parent / "val"
     native = (192, 256)  # synth-v1's frames; augmentation crops from these
     t0 = time.time()
@@ -313,7 +322,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     recorder = _rerun_recorder(args.rerun, args.stage) if args.rerun and ranks.main else None
     summary = train(task, config, args.out, resume=bool(args.resume), log=log, on_epoch_end=recorder, ranks=ranks)
     if ranks.main:
-        task.export(args.out, {**_provenance(args, summary, val_path), "processes": ranks.world})
+        provenance = {**_provenance(args, summary, val_path), "processes": ranks.world, "device": ranks.device.type}
+        task.export(args.out, provenance)
         log(f"done: {summary['step']} steps in {summary['wall_time_s']:.0f} s; weights in {args.out}")
     leave(ranks)
     return 0

@@ -6,10 +6,11 @@ from a generator seeded with (seed, e), and the augmentation of step s from one 
 have seen; with the model, optimizer and torch RNG state restored, it continues bit-exactly.
 
 Checkpoints (``OUT/checkpoint/``): ``state-<step>.safetensors`` holds every tensor
-(``model.<module>.<key>``, ``optim.<param index>.<key>``, ``rng.torch`` and, under torchrun,
-``rng.torch.<rank>``), ``state.json`` every scalar (step, epoch, optimizer hyper-parameters, the running
-loss, the training config) and the name of that tensor file. state.json is replaced last and atomically,
-so a run killed at any moment leaves a complete checkpoint. Nothing is pickled.
+(``model.<module>.<key>``, ``optim.<param index>.<key>``, ``rng.torch``, on a GPU also ``rng.cuda``,
+and under torchrun ``rng.torch.<rank>`` and ``rng.cuda.<rank>``), ``state.json`` every scalar (step,
+epoch, optimizer hyper-parameters, the running loss, the training config) and the name of that
+tensor file. state.json is replaced last and atomically, so a run killed at any moment leaves a
+complete checkpoint. Nothing is pickled.
 
 Under ``torchrun --nproc-per-node N`` (``ghost.train.distributed``) the same loop runs in N processes:
 ``--batch-size`` stays the whole step's batch, ``EpochSampler`` (a DistributedSampler over the epoch
@@ -17,6 +18,10 @@ order above) gives rank r every N-th frame of it, DistributedDataParallel averag
 rank r draws its augmentation and torch RNG from seed + r. So N processes take the steps one process
 takes, on the same frames; only the random augmentation and BatchNorm's batch statistics (over each
 process's share of the batch) differ.
+
+The networks train on ``ranks.device`` (a GPU, or the CPU): the task puts its networks and its
+batches there (``Task.to``); augmentation and the frame order are drawn on the CPU either way, so a
+GPU run sees the same batches as a CPU run. Checkpoints hold CPU tensors and load onto either.
 """
 
 from __future__ import annotations
@@ -38,7 +43,7 @@ from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DistributedSampler
 
-from ghost.train.distributed import ALONE, Ranks, gather_rng_states, mean_over_ranks
+from ghost.train.distributed import ALONE, Ranks, gather_rng_states, mean_over_ranks, restore_rng_states
 
 CHECKPOINT_DIR = "checkpoint"
 METRICS_CSV = "metrics.csv"
@@ -66,12 +71,17 @@ class Task(Protocol):
     trainable: the modules the optimizer updates (name -> module); checkpointed.
     frozen: modules used but not updated (e.g. the frozen backbone); not checkpointed.
     num_items: frames (or images) in the training set.
-    loss(indices, generator) -> (loss, logs): one batch's loss; draws augmentation from ``generator``.
+    to(device): put the networks (trainable and frozen) and the batches ``loss`` and ``validate``
+        build on ``device``; called once, before the optimizer is made.
+    loss(indices, generator) -> (loss, logs): one batch's loss; draws augmentation from ``generator``
+        (a CPU generator; ``indices`` a CPU tensor).
     validate() -> metrics: run on the validation data in eval mode.
     """
 
     trainable: dict[str, nn.Module]
     num_items: int
+
+    def to(self, device: torch.device) -> None: ...
 
     def loss(self, indices: torch.Tensor, generator: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]: ...
 
@@ -134,20 +144,22 @@ def save_checkpoint(
     task: Task,
     optimizer: torch.optim.Optimizer,
     scalars: dict[str, Any],
-    rng_states: list[torch.Tensor] | None = None,
+    rng_states: list[dict[str, torch.Tensor]] | None = None,
 ) -> None:
-    """Write the checkpoint (see the module docstring); ``rng_states``: every rank's, rank 0 first."""
+    """Write the checkpoint (see the module docstring); ``rng_states``: every rank's
+    (``distributed.rng_states``), rank 0 first; by default this process's CPU generator."""
     folder.mkdir(parents=True, exist_ok=True)
     tensors: dict[str, torch.Tensor] = {}
     for name, module in task.trainable.items():
         for key, value in module.state_dict().items():
-            tensors[f"model.{name}.{key}"] = value.detach().contiguous().clone()
+            tensors[f"model.{name}.{key}"] = value.detach().cpu().contiguous().clone()
     state = optimizer.state_dict()
     for index, entry in state["state"].items():
         for key, value in entry.items():
-            tensors[f"optim.{index}.{key}"] = torch.as_tensor(value).detach().contiguous().clone()
-    for rank, rng in enumerate(rng_states or [torch.get_rng_state()]):
-        tensors["rng.torch" if rank == 0 else f"rng.torch.{rank}"] = rng
+            tensors[f"optim.{index}.{key}"] = torch.as_tensor(value).detach().cpu().contiguous().clone()
+    for rank, states in enumerate(rng_states or [{"torch": torch.get_rng_state()}]):
+        for kind, rng in states.items():
+            tensors[f"rng.{kind}" if rank == 0 else f"rng.{kind}.{rank}"] = rng
     groups = [{k: v for k, v in g.items()} for g in state["param_groups"]]
     name = f"state-{scalars['step']:08d}.safetensors"
     save_file(tensors, str(folder / name))
@@ -181,9 +193,15 @@ def load_checkpoint(folder: Path, task: Task, optimizer: torch.optim.Optimizer, 
         if key.startswith("optim."):
             _, index, name = key.split(".", 2)
             optim_state.setdefault(int(index), {})[name] = value
+    # The optimizer moves its state onto its parameters' device.
     optimizer.load_state_dict({"state": optim_state, "param_groups": scalars.pop("param_groups")})
     scalars.pop("networks", None)
-    torch.set_rng_state(tensors.get(f"rng.torch.{ranks.rank}", tensors["rng.torch"]))
+    states = {}
+    for kind in ("torch", "cuda"):
+        state = tensors.get(f"rng.{kind}.{ranks.rank}", tensors.get(f"rng.{kind}"))
+        if state is not None:
+            states[kind] = state
+    restore_rng_states(states, ranks.device)
     return scalars
 
 
@@ -203,7 +221,7 @@ def _optimisation_step(step_module: nn.Module, optimizer, params, config: TrainC
     """One AdamW step on the batch ``indices`` at learning rate ``lr``; returns (loss, the loss terms)."""
     for group in optimizer.param_groups:
         group["lr"] = lr
-    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=config.bf16):
+    with torch.autocast(ranks.device.type, dtype=torch.bfloat16, enabled=config.bf16):
         loss, logs = step_module(indices, _generator(config.seed + ranks.rank, step, 11))
     optimizer.zero_grad(set_to_none=True)
     loss.float().backward()
@@ -270,7 +288,8 @@ def train(
         raise ValueError(f"--batch-size {config.batch_size} does not split over {ranks.world} processes")
     local_batch = config.batch_size // ranks.world
     log = log if ranks.main else (lambda _: None)
-    torch.manual_seed(config.seed + ranks.rank)
+    torch.manual_seed(config.seed + ranks.rank)  # seeds the CUDA generators too
+    task.to(ranks.device)
     params = _parameters(task)
     optimizer = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
     steps_per_epoch = task.num_items // config.batch_size
@@ -280,7 +299,8 @@ def train(
     step_module = _StepModule(task)
     if ranks.world > 1:  # after the resume: DDP starts every rank from rank 0's weights
         # Some stages hold parameters their loss does not reach (TransDINO does): DDP must look for them
-        # each step rather than wait for gradients that never come.
+        # each step rather than wait for gradients that never come. No device_ids, also on a GPU: the
+        # module is already there, and DDP would otherwise move the CPU frame indices onto it.
         step_module = DistributedDataParallel(step_module, find_unused_parameters=True)
     sampler = EpochSampler(task.num_items, ranks, config.seed)
     csv_path = out / METRICS_CSV

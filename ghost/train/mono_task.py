@@ -79,6 +79,12 @@ class MonoTask:
         self.val = resize_batch(
             {k: decode(k, v[:n]) for k, v in val.items() if k in ("rgb", "opaque_rgb", "depth", "mask", "K")}, size
         )
+        self.device = torch.device("cpu")
+
+    def to(self, device: torch.device) -> None:
+        """mono-lite, and from now on every batch, on ``device``; the frames stay on the CPU."""
+        self.device = torch.device(device)
+        self.model.to(self.device)
 
     def loss(self, indices, generator):
         batch = {
@@ -92,13 +98,16 @@ class MonoTask:
         )
         if self.camera is not None:
             b.opaque_rgb = simulate_camera(b.opaque_rgb, generator, self.camera)
+        b = b.to(self.device)
         scale = focal_scale(b.K, self.size[1], self.config.canonical_fx)
         weight = 1 + (self.object_weight - 1) * b.mask if self.object_weight != 1 else None
         return mono_loss(self.model(b.opaque_rgb), b.depth, scale, weight)
 
     def predict(self, rgb: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+        """Metric depth on the CPU of CPU frames, run on the task's device."""
+        rgb, K = rgb.to(self.device), K.to(self.device)
         scale = focal_scale(K, rgb.shape[-1], self.config.canonical_fx)
-        return self.model(rgb).float().exp() * scale.view(-1, 1, 1, 1)
+        return (self.model(rgb).float().exp() * scale.view(-1, 1, 1, 1)).cpu()
 
     def validate(self) -> dict[str, float]:
         out = {}

@@ -156,6 +156,14 @@ class StageTask:
         self.net_size = net_size
         self.config_overrides = dict(config_overrides or {})
         self.trainable: dict[str, nn.Module] = {}
+        self.device = torch.device("cpu")
+
+    def to(self, device: torch.device) -> None:
+        """The networks, trainable and upstream, and from now on every batch, on ``device``; the cached
+        frames stay on the CPU, where the augmentation runs."""
+        self.device = torch.device(device)
+        for module in (*self.trainable.values(), *self.upstream.values()):
+            module.to(self.device)
 
     def network_config(self, backbone: nn.Module | None = None) -> Any:
         """The stage's preset for ``backbone`` with ``--config`` overrides (JSON lists become the
@@ -178,7 +186,7 @@ class StageTask:
         b = self.stage_batch(TrainBatch.of(augmented), generator)
         if self.camera is not None:
             b.rgb = simulate_camera(b.rgb, generator, self.camera)
-        return b
+        return b.to(self.device)
 
     def stage_batch(self, b: TrainBatch, generator: torch.Generator) -> TrainBatch:
         """What a stage changes in a batch before the camera model (none by default)."""
@@ -187,7 +195,7 @@ class StageTask:
     def val_batches(self, batch_size: int = 16):
         val = TrainBatch.of(self.val)
         for i in range(0, val.rgb.shape[0], batch_size):
-            yield val[i : i + batch_size]
+            yield val[i : i + batch_size].to(self.device)
 
     # Upstream inputs, computed without gradients by frozen modules.
     @torch.no_grad()
@@ -302,7 +310,7 @@ class TransDINOTask(StageTask):
         ious, fg = [], []
         for b in self.val_batches():
             pred = torch.sigmoid(self.net(b.rgb, self.backbone(b.rgb)).float()) > MASK_THRESHOLD
-            for p, g in zip(pred[:, 0].numpy(), (b.mask[:, 0] > 0.5).numpy()):
+            for p, g in zip(pred[:, 0].cpu().numpy(), (b.mask[:, 0] > 0.5).cpu().numpy()):
                 ious.append(metrics.miou(p, g))
                 fg.append(metrics.mask_iou(p, g))
         return {"val_miou": float(np.mean(ious)), "val_iou_object": float(np.nanmean(fg))}
