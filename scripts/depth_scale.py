@@ -5,6 +5,10 @@
 Per frame, the ratio of the medians over the pixels with ground-truth depth outside the glass mask
 (where the raw photo shows the true surface); per dataset, the median of the frames' ratios. 1 is a
 right scale; mono-lite's target on real photos is 0.8-1.25.
+
+The table also gives the range of the frames' true and predicted median depths. A model that reads
+the distance from the image spreads its predictions as the truth spreads; one that has learned only
+its training set's distances answers within them, whatever the frame.
 """
 
 from __future__ import annotations
@@ -18,25 +22,36 @@ from ghost.data import open_dataset
 from ghost.downstream import get_depth_model
 
 
-def scale_ratios(data: Path, model) -> list[float]:
-    ratios = []
-    for sample in open_dataset(data):
-        predicted = model.predict(sample.rgb, K=sample.K).depth
+def median_depths(data: Path, model, limit: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(true, predicted) median depth of each frame, over the valid pixels outside the mask."""
+    true, predicted = [], []
+    dataset = open_dataset(data)
+    for index in range(len(dataset) if limit is None else min(limit, len(dataset))):
+        sample = dataset[index]
+        depth = model.predict(sample.rgb, K=sample.K).depth
         valid = (sample.depth > 0) & ~sample.mask
-        ratios.append(float(np.median(predicted[valid]) / np.median(sample.depth[valid])))
-    return ratios
+        true.append(float(np.median(sample.depth[valid])))
+        predicted.append(float(np.median(depth[valid])))
+    return np.array(true), np.array(predicted)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("data", type=Path, nargs="+", help="datasets open_dataset reads, with depth and masks")
     parser.add_argument("--depth", default="mono-lite", help="depth model name (as for ghost eval)")
+    parser.add_argument("--limit", type=int, help="the first N frames of each dataset")
     args = parser.parse_args()
     model = get_depth_model(args.depth)
-    print("| data | frames | median predicted / true depth | per frame (first 6) |\n|---|---:|---:|---|")
+    print("| data | frames | median predicted / true depth | per frame (first 6) | true depth (m) | predicted (m) |")
+    print("|---|---:|---:|---|---|---|")
     for data in args.data:
-        ratios = scale_ratios(data, model)
-        print(f"| {data} | {len(ratios)} | {np.median(ratios):.2f} | {', '.join(f'{r:.2f}' for r in ratios[:6])} |")
+        true, predicted = median_depths(data, model, args.limit)
+        ratios = predicted / true
+        spread = [f"{np.median(d):.2f} ({d.min():.2f}-{d.max():.2f})" for d in (true, predicted)]
+        print(
+            f"| {data} | {len(ratios)} | {np.median(ratios):.2f} | {', '.join(f'{r:.2f}' for r in ratios[:6])} "
+            f"| {spread[0]} | {spread[1]} |"
+        )
 
 
 if __name__ == "__main__":
