@@ -36,7 +36,7 @@ class Ranks:
 ALONE = Ranks()  # one process on the CPU: the default everywhere
 
 
-def training_device(requested: str = "auto", local_rank: int | None = None) -> torch.device:
+def training_device(requested: str = "auto") -> torch.device:
     """The device ``--device`` names for this process: ``auto`` is this process's GPU when CUDA is
     available (torchrun's LOCAL_RANK picks which), else the CPU."""
     if requested not in DEVICES:
@@ -45,7 +45,7 @@ def training_device(requested: str = "auto", local_rank: int | None = None) -> t
         return torch.device("cpu")
     if not torch.cuda.is_available():
         raise ValueError("--device cuda: this torch sees no CUDA GPU (a CPU build, or no driver); use --device cpu")
-    index = int(os.environ.get("LOCAL_RANK", "0")) if local_rank is None else local_rank
+    index = int(os.environ.get("LOCAL_RANK", "0"))
     if index >= torch.cuda.device_count():
         raise ValueError(f"process {index} on this node has no GPU of its own: {torch.cuda.device_count()} visible")
     return torch.device("cuda", index)
