@@ -41,8 +41,6 @@ from scipy.spatial import cKDTree
 
 TRAY_REGION = (0.16, 0.12)  # half-extents (m) of where the objects' centres lie inside a tray
 TRAY_MARGIN = 0.06  # from that region to the tray's inner walls
-
-
 GAP = (0.001, 0.004)  # the clearance (m) between two objects of a group: they touch, as far as a camera sees
 
 
@@ -73,8 +71,8 @@ def touching_group(make_mesh, rng, size: int) -> trimesh.Trimesh:
         mesh.apply_translation([-(lo[0] + hi[0]) / 2, -(lo[1] + hi[1]) / 2, -lo[2]])
         footprint = _footprint(mesh, rng)
         if members:
-            # From far out along a random direction towards the group's centre, move in while the
-            # clearance exceeds the gap (bisection on the distance from the centre).
+            # Along a random direction from the first object's centre, the nearest distance at which
+            # the footprints are still the gap apart (bisection: inside it they overlap).
             angle = rng.uniform(0, 2 * np.pi)
             direction = np.array([math.cos(angle), math.sin(angle)])
             gap = rng.uniform(*GAP)
