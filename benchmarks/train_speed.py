@@ -2,12 +2,14 @@
 
 Each stage trains for ``--steps`` steps of ``ghost train`` (the lite preset, the paper's 256x256 and batch
 8 by default) on the first ``--frames`` synth-v1 training frames, once in one process and once in
-``--processes`` processes under ``torchrun`` (gloo, one thread each). Seconds per step come from the
+``--processes`` processes under ``torchrun`` (gloo, one thread each, on the CPU; nccl and one GPU
+each with ``--device cuda``). Seconds per step come from the
 run's own metrics.csv (wall time at the last step, which includes the first, slower step); peak memory
 is the largest resident set of any one process (``wait4``'s ``ru_maxrss``). The table ends with what one
 epoch of the paper's ClearPose subset (54,454 frames, batch 8: 6,807 steps) would take at that speed.
 
-    python benchmarks/train_speed.py [--steps 10] [--frames 64] [--processes 2] [--stages transdino mono]
+    python benchmarks/train_speed.py [--steps 10] [--frames 64] [--processes 2] [--stages transdino mono] \
+        [--device cuda]
 """
 
 from __future__ import annotations
@@ -60,7 +62,7 @@ def measure(stage: str, processes: int, data: tuple[Path, Path], args, work: Pat
     ghost = ["-m", "ghost.cli", "train", stage, "--data", str(data[0]), "--val", str(data[1]), "--out", str(out),
              "--epochs", "100", "--max-steps", str(args.steps), "--batch-size", str(args.batch_size),
              "--resolution", args.resolution, "--val-limit", "2", "--cache", str(work / "cache"),
-             "--checkpoint-every", str(10 * args.steps), *UPSTREAM[stage]]  # fmt: skip
+             "--checkpoint-every", str(10 * args.steps), "--device", args.device, *UPSTREAM[stage]]  # fmt: skip
     env = dict(os.environ)
     if processes == 1:
         command = [sys.executable, *ghost]
@@ -85,11 +87,15 @@ def main() -> int:
     parser.add_argument("--resolution", default="256x256")
     parser.add_argument("--processes", type=int, default=2)
     parser.add_argument("--stages", nargs="+", default=list(UPSTREAM), choices=list(UPSTREAM))
+    parser.add_argument("--device", choices=("auto", "cpu", "cuda"), default="cpu", help="ghost train's --device")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="ghost-train-speed-") as tmp:
         work = Path(tmp)
         data = _subset(args.frames, work / "data")
-        print(f"lite preset, {args.resolution}, batch {args.batch_size}, {args.steps} steps, {os.cpu_count()} CPUs")
+        print(
+            f"lite preset, {args.resolution}, batch {args.batch_size}, {args.steps} steps, {os.cpu_count()} CPUs, "
+            f"device {args.device}"
+        )
         print("| stage | processes | s / step | peak MB per process | ClearPose epoch (h) |")
         print("|---|---:|---:|---:|---:|")
         for stage in args.stages:
