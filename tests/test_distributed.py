@@ -205,9 +205,10 @@ def test_without_cuda_auto_trains_on_the_cpu_and_cuda_is_refused_clearly(tmp_pat
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
-def test_a_gpu_run_takes_the_steps_of_a_cpu_run(script, tmp_path):
+def test_a_gpu_run_takes_the_steps_of_a_cpu_run(script, tmp_path, monkeypatch):
     """On a GPU the loop draws the same batches and makes the same updates, within float error, and
     its checkpoint holds CPU tensors."""
+    monkeypatch.setattr(torch.backends.cudnn, "allow_tf32", False)  # full fp32 convolutions, as on the CPU
     module = _line_task_module(script)
     weights = {}
     for device in ("cpu", "cuda"):
