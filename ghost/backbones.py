@@ -250,7 +250,6 @@ class SamePadConv2d(nn.Conv2d):
         super().__init__(
             c_in, c_out, kernel, stride=stride, groups=groups, bias=False, padding=kernel // 2 if symmetric else 0
         )
-        self.tf_same = tf_same
         self.pads_itself = not symmetric
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -262,11 +261,6 @@ class SamePadConv2d(nn.Conv2d):
             if any(pads):
                 x = nn.functional.pad(x, pads)
         return super().forward(x)
-
-
-def _relu6(x: torch.Tensor) -> torch.Tensor:
-    """ReLU6 as hardtanh(0, 6), the same function: torch's relu6 takes a slower path on channels-last maps."""
-    return nn.functional.hardtanh(x, 0.0, 6.0)
 
 
 def _batch_norm(channels: int) -> nn.BatchNorm2d:
