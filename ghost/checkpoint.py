@@ -6,8 +6,9 @@ Layout::
                                     the SHA-256 of every weights file, and optionally "model_size"
                                     [H, W], the resolution the networks were trained at (default 256x256);
                                     optionally "mask_size" [H, W], TransDINO's own, and "mirror_mask"
-                                    (true: average TransDINO with its mirrored run) and "mask_threshold"
-                                    (default 0.5), all read by GhostPipeline
+                                    (true: average TransDINO with its mirrored run), "mask_threshold"
+                                    (default 0.5) and "grey_texture" (true: paste GeoSemTransNet's
+                                    texture as its luma), all read by GhostPipeline
     DIR/backbone.safetensors        the lite or EfficientNet-Lite backbone (absent for DINOv3, which
                                     lives in its own HF folder)
     DIR/transdino.safetensors  DIR/transdecomp.safetensors  DIR/dafnet.safetensors  DIR/geosemtransnet.safetensors
@@ -148,6 +149,7 @@ class Manifest:
     mask_size: tuple[int, int] | None = None
     mirror_mask: bool = False
     mask_threshold: float | None = None
+    grey_texture: bool = False
 
     REQUIRED = ("size", "backbone", "stages", "provenance")
 
@@ -190,6 +192,8 @@ class Manifest:
             data["mirror_mask"] = True
         if self.mask_threshold is not None:
             data["mask_threshold"] = float(self.mask_threshold)
+        if self.grey_texture:
+            data["grey_texture"] = True
         return data
 
 
@@ -265,6 +269,7 @@ def save_stages(
     mask_size: tuple[int, int] | None = None,
     mirror_mask: bool = False,
     mask_threshold: float | None = None,
+    grey_texture: bool = False,
 ) -> Path:
     """Write a weights directory (manifest last, so a half-written directory never looks complete).
 
@@ -273,6 +278,7 @@ def save_stages(
         mask_size: (H, W) TransDINO runs at, when not ``model_size``.
         mirror_mask: record that TransDINO's probability is to be averaged with the mirrored image's.
         mask_threshold: the probability above which a pixel is glass, when not 0.5.
+        grey_texture: record that the composite takes GeoSemTransNet's texture as its luma.
     """
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
@@ -299,6 +305,7 @@ def save_stages(
         mask_size=None if mask_size is None else (int(mask_size[0]), int(mask_size[1])),
         mirror_mask=bool(mirror_mask),
         mask_threshold=None if mask_threshold is None else float(mask_threshold),
+        grey_texture=bool(grey_texture),
     )
     (root / MANIFEST).write_text(json.dumps(manifest.to_json(), indent=2) + "\n")
     return root

@@ -43,7 +43,7 @@ class GhostLayers:
     normal: np.ndarray  # (H, W, 3) unit, OpenCV camera frame
     confidence: np.ndarray  # (H, W) vMF kappa
     textured: np.ndarray  # (H, W, 3) GeoSemTransNet output, whole image
-    composite: np.ndarray  # (H, W, 3) textured inside the mask, the input outside
+    composite: np.ndarray  # (H, W, 3) textured (or its luma: grey_texture) inside the mask, the input outside
     input_size: tuple[int, int]  # (H, W) of rgb
     model_size: tuple[int, int]  # (H, W) the networks ran at
     timings: dict[str, float] = field(default_factory=dict)

@@ -11,7 +11,8 @@ manifest records another training size); every output is resized back to the inp
 TransDINO may run at its own ``mask_size`` (the backbone then runs a second time, at that size, for
 it), may average its probability with that of the mirrored image (``mirror_mask``), and may cut it at
 its own ``mask_threshold``; all three are read from the manifest, which records how its weights are
-meant to run. Overrides reproduce the paper's ablations (Table 5):
+meant to run. So is ``grey_texture``: the composite takes GeoSemTransNet's texture as its BT.601 luma
+on all three channels (``GhostPipeline``'s docstring says why). Overrides reproduce the paper's ablations (Table 5):
 a given mask skips TransDINO, given normals skip DAF-Net, and ``skip`` drops TransDecomp (alpha = F = 0)
 or DAF-Net (normals = 0). Stages that did not run have confidence 0, which means "no estimate".
 """
@@ -36,6 +37,7 @@ from ghost.checkpoint import Manifest, default_weights_dir, load_stages
 from ghost.data.io import to_unit_float
 from ghost.inference import compile_for_inference, prepare_for_inference
 from ghost.layers import GhostLayers, Override
+from ghost.losses import t_gray
 from ghost.models.blocks import unit_vectors
 
 MODEL_SIZE = (256, 256)
@@ -153,6 +155,13 @@ class GhostPipeline:
     not for training afterwards; load a fresh copy for that. With ``compile`` they are also
     ``torch.compile``d: faster per image, but the first call compiles (about a minute for the full
     networks on two cores), so it suits batches of images, not a one-off run.
+
+    ``grey_texture`` pastes GeoSemTransNet's texture as its BT.601 luma (``T_gray`` of Eq. 16) on
+    all three channels; the ``textured`` layer stays the network's own output. The paper's
+    objective asks for a neutral coat inside the mask: L_sfs and L_grad constrain the luma only, and
+    L_fg compares every channel with the grey F. A small network meets that only partly and adds
+    tints that are not paint, which a downstream depth model may read as markings on the surface.
+    Off by default, which is the paper's 3-channel texture as it comes.
     """
 
     def __init__(
@@ -164,6 +173,7 @@ class GhostPipeline:
         mask_size: tuple[int, int] | None = None,
         mirror_mask: bool = False,
         mask_threshold: float = MASK_THRESHOLD,
+        grey_texture: bool = False,
         trained: bool = True,
         manifest: Manifest | None = None,
         bf16: bool = False,
@@ -182,6 +192,7 @@ class GhostPipeline:
         self.mask_size = tuple(mask_size or model_size)
         self.mirror_mask = bool(mirror_mask)
         self.mask_threshold = float(mask_threshold)
+        self.grey_texture = bool(grey_texture)
         if not 0.0 < self.mask_threshold < 1.0:
             raise ValueError(f"mask_threshold must lie strictly between 0 and 1, got {mask_threshold}")
         if len(self.mask_size) != 2 or min(self.mask_size) <= 0:
@@ -210,6 +221,7 @@ class GhostPipeline:
             mask_size=manifest.mask_size,
             mirror_mask=manifest.mirror_mask,
             mask_threshold=MASK_THRESHOLD if manifest.mask_threshold is None else manifest.mask_threshold,
+            grey_texture=manifest.grey_texture,
             trained=manifest.trained,
             manifest=manifest,
             bf16=bf16,
@@ -299,7 +311,8 @@ class GhostPipeline:
         inside = full_mask.float()
         normal_full = given_normals if given_normals is not None else _unit(_resize(small.normal.float(), size))
         textured = _resize(small.textured.float(), size).clamp(0, 1)
-        composite = torch.where(full_mask, textured, rgb_full)
+        pasted = t_gray(textured).expand_as(textured) if self.grey_texture else textured
+        composite = torch.where(full_mask, pasted, rgb_full)
         return GhostLayers(
             rgb=rgb,
             mask_prob=_to_numpy(full_prob),

@@ -152,7 +152,7 @@ def test_manifest_record_round_trips_and_reads_older_manifests_with_a_warning(li
     record = Manifest.from_json(shipped)
     assert record.to_json() == shipped
     assert record.model_size == (192, 256) and record.mask_size == (288, 384) and not record.mirror_mask
-    assert record.mask_threshold == 0.4 and record.trained
+    assert record.mask_threshold == 0.4 and record.grey_texture and record.trained
 
     untrained = json.loads((lite_dir / "manifest.json").read_text())
     assert Manifest.from_json(untrained).to_json() == untrained  # no optional entries written

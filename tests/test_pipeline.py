@@ -132,6 +132,19 @@ def test_manifest_model_size_is_used(tmp_path):
     assert layers.composite.shape == (90, 120, 3)
 
 
+def test_manifest_grey_texture_pastes_the_textures_luma_inside_the_mask_only(tmp_path):
+    rgb = np.random.default_rng(8).random((90, 120, 3), dtype=np.float32)
+    mask = np.zeros((90, 120), bool)
+    mask[20:60, 30:90] = True
+    colour = GhostPipeline.from_pretrained(_random_weights_with(tmp_path, "colour"))(rgb, mask=mask)
+    grey = GhostPipeline.from_pretrained(_random_weights_with(tmp_path, "grey", grey_texture=True))(rgb, mask=mask)
+    np.testing.assert_array_equal(grey.textured, colour.textured)  # the network's own layer is kept
+    luma = colour.textured @ np.array([0.299, 0.587, 0.114], np.float32)
+    np.testing.assert_allclose(grey.composite[mask], np.repeat(luma[mask, None], 3, axis=1), atol=1e-6)
+    np.testing.assert_array_equal(grey.composite[~mask], rgb[~mask])
+    assert np.ptp(colour.composite[mask], axis=1).mean() > 0.01  # random weights do paint in colour
+
+
 def test_manifest_mask_size_mirror_and_threshold_reach_transdino(tmp_path):
     root = _random_weights_with(
         tmp_path, "wm", model_size=(128, 160), mask_size=(192, 224), mirror_mask=True, mask_threshold=0.9

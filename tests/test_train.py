@@ -322,6 +322,7 @@ def test_assembling_the_shipped_weights_directory_reproduces_it(tmp_path):
         mask_size=tuple(shipped["mask_size"]),
         mirror_mask=shipped.get("mirror_mask", False),
         mask_threshold=shipped["mask_threshold"],
+        grey_texture=shipped.get("grey_texture", False),
     )
     assert json.loads((tmp_path / "manifest.json").read_text()) == shipped
 

@@ -222,6 +222,11 @@ def _add_tool_commands(stages: argparse._SubParsersAction) -> None:
     asm.add_argument(
         "--mask-threshold", type=float, help="TransDINO's probability above which a pixel is glass (default 0.5)"
     )
+    asm.add_argument(
+        "--grey-texture",
+        action="store_true",
+        help="record in the manifest that the composite takes GeoSemTransNet's texture as its luma (grey)",
+    )
     asm.set_defaults(handler=cmd_assemble)
     avg = stages.add_parser("average", help="a run folder whose network is the mean of several runs' weights")
     avg.add_argument("--stage", choices=STAGES[:4], required=True)
@@ -430,6 +435,7 @@ def cmd_assemble(args: argparse.Namespace) -> int:
             mask_size=args.mask_size,
             mirror_mask=args.mirror_mask,
             mask_threshold=args.mask_threshold,
+            grey_texture=args.grey_texture,
         )
     except ValueError as error:
         return _setup_error(error)

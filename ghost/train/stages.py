@@ -605,6 +605,7 @@ def assemble(
     mask_size: tuple[int, int] | None = None,
     mirror_mask: bool = False,
     mask_threshold: float | None = None,
+    grey_texture: bool = False,
 ) -> Path:
     """A GHOST weights directory from four run folders (the backbone from the TransDINO run).
 
@@ -647,5 +648,6 @@ def assemble(
         mask_size=mask_size if mask_size != tuple(model_size) else None,
         mirror_mask=mirror_mask,
         mask_threshold=mask_threshold,
+        grey_texture=grey_texture,
     )
     return root
