@@ -12,9 +12,10 @@ TransDINO may run at its own ``mask_size`` (the backbone then runs a second time
 it), may average its probability with that of the mirrored image (``mirror_mask``), and may cut it at
 its own ``mask_threshold``; all three are read from the manifest, which records how its weights are
 meant to run. So is ``grey_texture``: the composite takes GeoSemTransNet's texture as its BT.601 luma
-on all three channels (``GhostPipeline``'s docstring says why). Overrides reproduce the paper's ablations (Table 5):
-a given mask skips TransDINO, given normals skip DAF-Net, and ``skip`` drops TransDecomp (alpha = F = 0)
-or DAF-Net (normals = 0). Stages that did not run have confidence 0, which means "no estimate".
+on all three channels (``GhostPipeline``'s docstring says why). Overrides reproduce the paper's
+ablations (Table 5): a given mask skips TransDINO, given normals skip DAF-Net, and ``skip`` drops
+TransDecomp (alpha = F = 0) or DAF-Net (normals = 0). Stages that did not run have confidence 0,
+which means "no estimate".
 """
 
 from __future__ import annotations
