@@ -58,13 +58,16 @@ class TrainBatch:
 
     def __getitem__(self, items: slice) -> TrainBatch:
         """The frames ``items`` of every field (a batch of validation frames)."""
-        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        return TrainBatch(**{name: None if v is None else v[items] for name, v in values.items()})
+        return self._map(lambda tensor: tensor[items])
 
     def to(self, device: torch.device) -> TrainBatch:
         """Every field on ``device`` (where the networks train)."""
+        return self._map(lambda tensor: tensor.to(device))
+
+    def _map(self, change) -> TrainBatch:
+        """A batch with ``change`` applied to every field the data has."""
         values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        return TrainBatch(**{name: None if v is None else v.to(device) for name, v in values.items()})
+        return TrainBatch(**{name: None if v is None else change(v) for name, v in values.items()})
 
 
 def augment_batch(
