@@ -105,3 +105,32 @@ def test_wide_crops_squeeze_the_frame_as_the_pipeline_squeezes_a_16_9_photo():
         fx_over_fy.append(float(out["K"][0, 0, 0] / out["K"][0, 1, 1]))
     assert max(fx_over_fy) == pytest.approx(1.0, abs=0.05)
     assert 0.75 - 1e-3 <= min(fx_over_fy) < 0.8
+
+
+def test_letterboxed_crops_keep_their_aspect_and_pad_the_bottom_as_mono_lite_runs_a_photo():
+    """With letterbox a wide crop is resized to the model's width at its own aspect (K stays
+    isotropic), its colour's last row repeats below it and its depth there is 0 (no loss)."""
+    h, w = 180, 320
+    K = torch.tensor([[[250.0, 0, 160], [0, 250.0, 90], [0, 0, 1]]])
+    batch = {"opaque_rgb": torch.rand(1, 3, h, w), "depth": torch.ones(1, 1, h, w), "K": K}
+    image_rows = []
+    for seed in range(20):
+        out = augment_batch(
+            batch,
+            (96, 128),
+            torch.Generator().manual_seed(seed),
+            min_crop=0.6,
+            max_aspect=16 / 9,
+            flip=False,
+            jitter=0.0,
+            letterbox=True,
+        )
+        assert out["opaque_rgb"].shape == (1, 3, 96, 128)
+        assert float(out["K"][0, 0, 0] / out["K"][0, 1, 1]) == pytest.approx(1.0, abs=0.02)
+        rows = int((out["depth"][0, 0, :, 0] > 0).sum())
+        assert torch.equal(out["depth"][0, 0, :rows], torch.ones(rows, 128))
+        assert torch.equal(out["depth"][0, 0, rows:], torch.zeros(96 - rows, 128))
+        last = out["opaque_rgb"][0, :, rows - 1 : rows]
+        assert torch.equal(out["opaque_rgb"][0, :, rows:], last.expand(3, 96 - rows, 128))
+        image_rows.append(rows)
+    assert 72 <= min(image_rows) < 80 and max(image_rows) >= 90  # 16:9 to 4:3 crops

@@ -38,6 +38,22 @@ def resize_batch(batch: dict[str, torch.Tensor], size: tuple[int, int]) -> dict[
     return out
 
 
+def pad_rows(batch: dict[str, torch.Tensor], height: int) -> dict[str, torch.Tensor]:
+    """Every field filled at the bottom up to ``height`` rows: the colour fields repeat their last
+    row (as mono-lite's adapter pads a photo), the others get zeros (depth 0 is invalid, so no loss
+    falls there). ``K`` is unchanged: the image keeps its top-left corner."""
+    out = {}
+    for key, value in batch.items():
+        pad = height - value.shape[-2] if key != "K" else 0
+        if pad <= 0:
+            out[key] = value
+        elif key in COLOUR_FIELDS:
+            out[key] = F.pad(value, (0, 0, 0, pad), mode="replicate")
+        else:
+            out[key] = F.pad(value, (0, 0, 0, pad))
+    return out
+
+
 @dataclass
 class TrainBatch:
     """A batch of training frames as (B, C, h, w) tensors at the training size (``K`` (B, 3, 3)), the
@@ -79,6 +95,7 @@ def augment_batch(
     flip: bool = True,
     jitter: float = 0.15,
     max_aspect: float | None = None,
+    letterbox: bool = False,
 ) -> dict[str, torch.Tensor]:
     """Each item cropped to a random window (side in [min_crop, 1] of the image, same aspect as
     ``size``), resized to ``size``, flipped with probability 1/2 and colour-jittered alike across
@@ -86,7 +103,11 @@ def augment_batch(
 
     ``max_aspect`` (width / height, e.g. 16 / 9) draws each crop's aspect uniformly between
     ``size``'s and it, so the resize squeezes the crop horizontally: what a 1280x720 photo goes
-    through when the pipeline resizes it to its 4:3 model size."""
+    through when the pipeline resizes it to its 4:3 model size.
+
+    ``letterbox`` keeps each crop's aspect instead: it is resized to ``size``'s width and its
+    bottom rows are filled up to ``size``'s height (:func:`pad_rows`), which is how mono-lite's
+    adapter runs a photo wider than 4:3."""
     n = next(v for k, v in batch.items() if k != "K").shape[0]
     h, w = next(v for k, v in batch.items() if k != "K").shape[-2:]
     items = []
@@ -110,7 +131,12 @@ def augment_batch(
                     item[k] = K
                 else:
                     item[k] = v[..., top : top + ch, left : left + cw]
-        item = resize_batch(item, size)
+        if letterbox:
+            item_h, item_w = next(v for k, v in item.items() if k != "K").shape[-2:]
+            rows = min(size[0], max(1, int(round(item_h * size[1] / item_w))))
+            item = pad_rows(resize_batch(item, (rows, size[1])), size[0])
+        else:
+            item = resize_batch(item, size)
         if flip and r[3] < 0.5:
             for k, v in item.items():
                 if k == "K":

@@ -96,6 +96,12 @@ def _add_start_arguments(p: argparse.ArgumentParser, stage: str) -> None:
             default=1.0,
             help="loss weight of the painted objects' pixels relative to the rest",
         )
+        p.add_argument(
+            "--letterbox",
+            action="store_true",
+            help="keep each crop's aspect (with --max-aspect), resized to the resolution's width and "
+            "padded at the bottom, as the adapter runs a photo wider than 4:3 (default: squeezed)",
+        )
     if stage != "mono":
         p.add_argument(
             "--backbone",
@@ -362,6 +368,7 @@ def _provenance(args: argparse.Namespace, summary: dict, val_path: Path) -> dict
         "object_weight",
         "min_crop",
         "max_aspect",
+        "letterbox",
     ):
         if hasattr(args, option):
             provenance[option] = getattr(args, option)
@@ -399,6 +406,7 @@ def _make_task(args, train_cache, val_cache):
             val_limit=args.val_limit,
             object_weight=args.object_weight,
             max_aspect=args.max_aspect,
+            letterbox=args.letterbox,
             camera=CameraModel() if args.camera else None,
         )
         if initial is not None:

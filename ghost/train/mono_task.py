@@ -56,10 +56,12 @@ class MonoTask:
         val_limit: int | None = None,
         object_weight: float = 1.0,
         max_aspect: float | None = None,
+        letterbox: bool = False,
         camera: CameraModel | None = None,
     ) -> None:
         self.config = config or MonoLiteConfig(input_width=size[1])
         self.max_aspect = max_aspect
+        self.letterbox = letterbox
         self.camera = camera
         self.model = MonoLite(self.config)
         self.trainable = {"mono": self.model}
@@ -94,7 +96,14 @@ class MonoTask:
             "K": self.K[indices],
         }
         b = TrainBatch.of(
-            augment_batch(batch, self.size, generator, min_crop=self.min_crop, max_aspect=self.max_aspect)
+            augment_batch(
+                batch,
+                self.size,
+                generator,
+                min_crop=self.min_crop,
+                max_aspect=self.max_aspect,
+                letterbox=self.letterbox,
+            )
         )
         if self.camera is not None:
             b.opaque_rgb = simulate_camera(b.opaque_rgb, generator, self.camera)
