@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+import shutil
+
 import pytest
 import torch
 from conftest import REQUIRE_SHARED_DATA, SHARED_DATA
@@ -89,7 +92,6 @@ def test_mono_lite_loads_the_shipped_weights_and_scales_with_the_focal_length():
 
 def test_config_overrides_reach_the_network_and_survive_export(frames, tmp_path):
     import argparse
-    import json
 
     from ghost.train.cli import cmd_export
 
@@ -109,7 +111,6 @@ def test_config_overrides_reach_the_network_and_survive_export(frames, tmp_path)
 
 def test_mono_export_rebuilds_the_trained_input_width(frames, tmp_path):
     import argparse
-    import json
 
     from ghost.train.cli import cmd_export
     from ghost.train.mono_task import MonoTask
@@ -123,7 +124,6 @@ def test_mono_export_rebuilds_the_trained_input_width(frames, tmp_path):
 
 def test_mono_lite_on_an_imagenet_efficientnet_trains_and_reloads_without_the_imagenet_file(frames, tmp_path):
     import argparse
-    import json
 
     from safetensors.torch import save_file
 
@@ -208,7 +208,6 @@ def test_transdino_fine_tunes_from_the_shipped_weights_directory():
     """`ghost train transdino --backbone assets/weights/ghost-lite --init assets/weights/ghost-lite`
     starts from the shipped network, with its (wider than preset) architecture and frozen backbone."""
     import dataclasses
-    import json
 
     from ghost.checkpoint import DEFAULT_WEIGHTS_DIR, load_stages
     from ghost.train.stages import make_task
@@ -308,7 +307,6 @@ def test_background_negatives_need_backgrounds(frames):
 def test_assembling_the_shipped_weights_directory_reproduces_it(tmp_path):
     """Every stage read from a weights directory (not a run folder) keeps its weights, config,
     provenance and run-time settings: the same four files, hash for hash, and the same manifest."""
-    import json
 
     from ghost.checkpoint import DEFAULT_WEIGHTS_DIR
     from ghost.train.stages import assemble
@@ -346,6 +344,16 @@ def test_average_runs_is_the_mean_of_their_weights(frames, tmp_path):
     shipped, _ = load_run_stage(DEFAULT_WEIGHTS_DIR, "backbone")
     kept, _ = load_run_stage(tmp_path / "td", "backbone")
     assert all(torch.equal(v, shipped.state_dict()[k]) for k, v in kept.state_dict().items())
+
+    # Runs that differ only in how they were trained (here, what of the encoder was frozen) average too.
+    unfrozen = tmp_path / "unfrozen"
+    shutil.copytree(DEFAULT_WEIGHTS_DIR, unfrozen)
+    manifest = json.loads((unfrozen / "manifest.json").read_text())
+    manifest["stages"]["transdino"]["config"]["rgb_encoder_frozen_stride"] = 0
+    (unfrozen / "manifest.json").write_text(json.dumps(manifest))
+    average_runs([DEFAULT_WEIGHTS_DIR, unfrozen], "transdino", tmp_path / "td-unfrozen")
+    _, info = load_run_stage(tmp_path / "td-unfrozen", "transdino")
+    assert info["config"]["rgb_encoder_frozen_stride"] == 8  # the first run's
 
     torch.manual_seed(0)
     narrow = TransDecompTask(frames, frames, SIZE, upstream={}, config_overrides={"encoder_channels": [4, 8, 16, 32]})

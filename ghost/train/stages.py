@@ -552,17 +552,26 @@ def _as_list(value: Any) -> Any:
     return list(value) if isinstance(value, (list, tuple)) else value
 
 
+# Config fields that say how a network was trained (what was frozen, where its start was read
+# from), not what it computes: runs that differ only in these average like any others.
+TRAINING_ONLY_FIELDS = frozenset({"rgb_encoder_frozen_stride", "rgb_encoder_weights"})
+
+
 def average_runs(runs: list[Path], stage: str, out: Path) -> Path:
     """A run folder whose ``stage`` network is the mean of the runs' weights (a "model soup").
 
     Meant for runs fine-tuned from one starting point, which stay close enough in weight space for
     their mean to be a network too; BatchNorm statistics are averaged like the weights. The
-    TransDINO runs' frozen backbone must be the same in all of them and is kept.
+    TransDINO runs' frozen backbone must be the same in all of them and is kept. The mean keeps
+    the first run's config, training-only fields (``TRAINING_ONLY_FIELDS``) included.
     """
     if len(runs) < 2:
         raise ValueError("ghost train average needs two runs or more")
     loaded = [load_run_stage(run, stage) for run in runs]
-    configs = [json.dumps(info["config"], sort_keys=True) for _, info in loaded]
+    configs = [
+        json.dumps({k: v for k, v in info["config"].items() if k not in TRAINING_ONLY_FIELDS}, sort_keys=True)
+        for _, info in loaded
+    ]
     if len(set(configs)) > 1:
         raise ValueError(
             f"ghost train average: the {stage} networks of {', '.join(map(str, runs))} differ in architecture"
