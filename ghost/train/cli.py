@@ -96,12 +96,6 @@ def _add_start_arguments(p: argparse.ArgumentParser, stage: str) -> None:
             default=1.0,
             help="loss weight of the painted objects' pixels relative to the rest",
         )
-        p.add_argument(
-            "--letterbox",
-            action="store_true",
-            help="keep each crop's aspect (with --max-aspect), resized to the resolution's width and "
-            "padded at the bottom, as the adapter runs a photo wider than 4:3 (default: squeezed)",
-        )
     if stage != "mono":
         p.add_argument(
             "--backbone",
@@ -151,6 +145,13 @@ def _add_augmentation_arguments(p: argparse.ArgumentParser, stage: str) -> None:
         help="pass every training image through a camera model (blur, sensor noise, JPEG) applied "
         "to every pixel alike (ghost.train.augment.CameraModel)",
     )
+    if stage == "mono":
+        p.add_argument(
+            "--letterbox",
+            action="store_true",
+            help="keep each crop's aspect (with --max-aspect), resized to the resolution's width and "
+            "padded at the bottom, as the adapter runs a photo wider than 4:3 (default: squeezed)",
+        )
     if stage != "mono":
         p.add_argument(
             "--denoise",
