@@ -153,22 +153,14 @@ def test_mono_lite_on_an_imagenet_efficientnet_trains_and_reloads_without_the_im
 
 
 def test_mono_fine_tuning_takes_the_architecture_of_the_weights_it_starts_from(frames):
-    import argparse
-
+    from ghost.cli import build_parser
     from ghost.downstream.mono import DEFAULT_WEIGHTS_DIR, load_mono
     from ghost.train.cli import _make_task
 
     shipped, _ = load_mono(DEFAULT_WEIGHTS_DIR)
-    args = argparse.Namespace(
-        stage="mono",
-        config=None,
-        resolution=SIZE,
-        val_limit=None,
-        object_weight=1.0,
-        max_aspect=None,
-        camera=False,
-        init=DEFAULT_WEIGHTS_DIR,
-    )
+    # the command's own parser, so that every option the command has gets its default
+    command = "train mono --data unused --out unused --resolution 32x32 --init".split()
+    args = build_parser().parse_args([*command, str(DEFAULT_WEIGHTS_DIR)])
     task = _make_task(args, frames, frames)
     assert task.model.config.encoder == shipped.config.encoder == "efficientnet-lite0"
     for name, tensor in shipped.state_dict().items():
