@@ -305,6 +305,10 @@ class WireClient:
         self.messages: list[dict] = []
         self._changed = threading.Condition()
         sock = socket.create_connection(("127.0.0.1", port), timeout=timeout)
+        # The timeout bounds the TCP connect only: an idle tab must not drop after `timeout` seconds.
+        # It is cleared before websockets owns the socket (its reader thread may close it at once);
+        # open_timeout bounds the handshake.
+        sock.settimeout(None)
         self.ws = connect(
             f"ws://{host or f'127.0.0.1:{port}'}/",
             sock=sock,
@@ -314,7 +318,6 @@ class WireClient:
             max_size=None,
             compression=None,
         )
-        sock.settimeout(None)  # the connect timeout only: an idle tab must not drop after `timeout` seconds
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
 
