@@ -163,6 +163,7 @@ def test_mono_fine_tuning_takes_the_architecture_of_the_weights_it_starts_from(f
     args = build_parser().parse_args([*command, str(DEFAULT_WEIGHTS_DIR)])
     task = _make_task(args, frames, frames)
     assert task.model.config.encoder == shipped.config.encoder == "efficientnet-lite0"
+    assert task.model.config.input_width == 32  # it runs at the width it is trained at
     for name, tensor in shipped.state_dict().items():
         assert torch.equal(task.model.state_dict()[name], tensor), name
 

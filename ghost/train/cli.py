@@ -397,8 +397,10 @@ def _make_task(args, train_cache, val_cache):
             from ghost.downstream.mono import load_mono
 
             initial = load_mono(args.init)[0]
-        base = initial.config if initial is not None else MonoLiteConfig(input_width=args.resolution[1])
-        config = dataclasses.replace(base, **overrides)
+        base = initial.config if initial is not None else MonoLiteConfig()
+        # The network is fully convolutional; the width it runs at in the app is the width it was
+        # trained at, so a fine-tune at another --resolution records its own.
+        config = dataclasses.replace(base, **{"input_width": args.resolution[1], **overrides})
         task = MonoTask(
             train_cache,
             val_cache,
