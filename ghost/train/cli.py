@@ -326,10 +326,11 @@ def cmd_train(args: argparse.Namespace) -> int:
         task = _make_task(args, train_cache, val_cache)
     except ValueError as error:
         return _setup_error(error)
-    params = sum(p.numel() for m in task.trainable.values() for p in m.parameters())
+    params = [p for m in task.trainable.values() for p in m.parameters()]
+    trainable = sum(p.numel() for p in params if p.requires_grad)  # frozen encoder layers excluded
     log(
-        f"stage {args.stage}: {params / 1e6:.3f} M trainable parameters, "
-        f"resolution {args.resolution[1]}x{args.resolution[0]}"
+        f"stage {args.stage}: {sum(p.numel() for p in params) / 1e6:.3f} M parameters, "
+        f"{trainable / 1e6:.3f} M trainable, resolution {args.resolution[1]}x{args.resolution[0]}"
     )
     recorder = _rerun_recorder(args.rerun, args.stage) if args.rerun and ranks.main else None
     summary = train(task, config, args.out, resume=bool(args.resume), log=log, on_epoch_end=recorder, ranks=ranks)
