@@ -10,9 +10,11 @@ import torch
 
 from ghost.train.augment import (
     CameraModel,
+    add_render_grain,
     augment_batch,
     denoise_renders,
     gaussian_blur,
+    grain_bank,
     random_blur,
     simulate_camera,
 )
@@ -59,6 +61,31 @@ def test_denoising_takes_the_grain_off_a_noisy_render():
     assert clean.dtype == torch.uint8 and clean.shape == colours.shape
     assert _grain(clean.float() / 255) < 0.3 * _grain(colours.float() / 255)
     assert (clean.float() / 255 - ramp).abs().mean() < 0.02  # the picture itself stays
+
+
+def test_render_grain_comes_from_the_glass_and_lands_on_every_pixel():
+    """The grain the denoiser took out of the glass, and only there, is put back on glass and table
+    alike: a grey frame gets it as much on one half as on the other."""
+    generator = torch.Generator().manual_seed(4)
+    clean = torch.full((2, 3, 32, 32), 128, dtype=torch.uint8)
+    glass = torch.zeros(2, 1, 32, 32, dtype=torch.uint8)
+    glass[..., 8:24, 8:24] = 1
+    noisy = clean.clone()
+    noisy[:, :, 8:24, 8:24] = (128 + 12 * torch.randn(2, 3, 16, 16, generator=generator)).round().clamp(0, 255).to(torch.uint8)
+    noisy[:, :, :4, :4] = 250  # a table highlight the denoiser also removed: not grain of the glass
+    bank = grain_bank(noisy, clean, glass, generator, size=256)
+    assert bank.shape == (256, 3) and bank.dtype == torch.int16
+    assert bank.abs().max() < 80 and 8 < bank.float().std() < 16
+
+    flat = torch.full((64, 3, 32, 64), 0.5)
+    out = add_render_grain(flat, torch.Generator().manual_seed(0), bank, p=1.0)
+    left, right = (out[..., :32] - 0.5).flatten(1).std(1), (out[..., 32:] - 0.5).flatten(1).std(1)
+    assert torch.allclose(left, right, rtol=0.25, atol=2e-3)
+    assert 0.2 < (left.max() / (bank.float().std() / 255)).item() <= 1.1  # one strength in [0, 1] a frame
+    assert len({round(v, 4) for v in left.tolist()}) > 32
+    assert torch.equal(add_render_grain(flat, torch.Generator().manual_seed(0), bank, p=0.0), flat)
+    with pytest.raises(ValueError, match="no glass"):
+        grain_bank(noisy, clean, torch.zeros_like(glass), generator)
 
 
 def test_camera_model_adds_the_same_noise_on_glass_and_table():

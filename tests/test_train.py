@@ -191,6 +191,7 @@ def _fine_tune_shipped_transdino_args(size, config=None, **changes):
         background_negatives=0.0,
         blur_sigma=0.0,
         denoise=0.0,
+        render_grain=0.0,
         camera=False,
         max_aspect=None,
     )
@@ -224,6 +225,21 @@ def test_transdino_fine_tunes_from_the_shipped_weights_directory():
     task.net.eval()
     with torch.inference_mode():
         assert task.validate()["val_miou"] > 0.75  # the shipped network segments these frames, not a fresh one
+
+
+def test_render_grain_needs_the_grain_that_denoising_removes():
+    """`--render-grain` puts back the grain `--denoise` took out; alone it has none to give, and it is
+    a probability."""
+    from ghost.train.stages import make_task
+
+    size = (192, 256)
+    val = encode_samples(open_dataset(SHARED_DATA / "synth-v1" / "val")[:2], size)
+    with pytest.raises(ValueError, match="give --denoise too"):
+        make_task(_fine_tune_shipped_transdino_args(size, render_grain=0.5), val, val)
+    with pytest.raises(ValueError, match="probability"):
+        make_task(_fine_tune_shipped_transdino_args(size, render_grain=1.5, denoise=5.0), val, val)
+    task = make_task(_fine_tune_shipped_transdino_args(size, render_grain=0.5, denoise=5.0), val, val)
+    assert task.grain_bank is not None and task.grain_bank.shape[1] == 3
 
 
 def test_transdino_grows_an_image_guided_refinement_from_the_shipped_weights():

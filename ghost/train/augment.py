@@ -1,5 +1,5 @@
 """Batch augmentation on cached tensors: random crop + resize, flip, colour jitter, K kept consistent;
-and the render-to-photo steps (denoising the renders once, a camera model on every pixel).
+and the render-to-photo steps (denoising the renders once, grain and a camera model on every pixel).
 
 Works on a dict of (B, C, H, W) tensors already decoded to float. Colours are resized bilinearly,
 depth, masks and normals by nearest neighbour (no depth is invented across an edge). K follows the
@@ -186,6 +186,43 @@ def denoise_renders(colours: torch.Tensor, strength: float) -> torch.Tensor:
     frames = colours.permute(0, 2, 3, 1).contiguous().numpy()
     out = np.stack([cv2.fastNlMeansDenoisingColored(np.ascontiguousarray(f), None, h, h, 5, 15) for f in frames])
     return torch.from_numpy(out).permute(0, 3, 1, 2).contiguous()
+
+
+def grain_bank(raw: torch.Tensor, denoised: torch.Tensor, masks: torch.Tensor, generator: torch.Generator,
+               size: int = 1 << 20) -> torch.Tensor:
+    """(size, 3) int16 samples of the Monte Carlo grain the denoiser took out of the glass.
+
+    ``raw`` and ``denoised`` are (N, 3, H, W) uint8 renders, ``masks`` (N, 1, H, W) their glass. The
+    grain is ``raw - denoised`` at glass pixels, where path tracing is noisiest; at most ``size``
+    pixels are drawn, uniformly over the frames' glass.
+    """
+    residual = raw.to(torch.int16) - denoised.to(torch.int16)
+    glass = residual.permute(0, 2, 3, 1)[masks[:, 0] > 0]
+    if glass.shape[0] == 0:
+        raise ValueError("no glass pixels to take Monte Carlo grain from")
+    return glass[torch.randint(glass.shape[0], (min(size, glass.shape[0]),), generator=generator)]
+
+
+def add_render_grain(images: torch.Tensor, generator: torch.Generator, bank: torch.Tensor, p: float) -> torch.Tensor:
+    """(B, 3, H, W) images in [0, 1], each with probability ``p`` given Monte Carlo grain on every pixel.
+
+    Why: denoising takes the grain out of the training frames, but renders that were not denoised
+    (synth-v1 val, anyone's Mitsuba frames) have it, strongest on the glass, and a network that never
+    saw grain reads it as texture (false blobs on a grainy table, glass missed behind grain). Grain
+    drawn at random from the glass's own (:func:`grain_bank`) and added to every pixel alike, at a
+    strength drawn from [0, 1] per frame, teaches the network that grain is no cue either way.
+    """
+    out = []
+    for image in images:
+        if torch.rand((), generator=generator).item() >= p:
+            out.append(image[None])
+            continue
+        h, w = image.shape[-2:]
+        picks = torch.randint(bank.shape[0], (h * w,), generator=generator)
+        grain = bank[picks].T.reshape(3, h, w).float() / 255
+        strength = torch.rand((), generator=generator).item()
+        out.append((image + strength * grain).clamp(0, 1)[None])
+    return torch.cat(out)
 
 
 @dataclass(frozen=True)

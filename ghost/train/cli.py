@@ -161,6 +161,14 @@ def _add_augmentation_arguments(p: argparse.ArgumentParser, stage: str) -> None:
             help="denoise the training frames once by non-local means of this strength in 8-bit levels "
             "(0 = off), taking out the renders' Monte Carlo grain",
         )
+        p.add_argument(
+            "--render-grain",
+            type=float,
+            default=0.0,
+            metavar="P",
+            help="with --denoise: give this fraction of the training frames the grain the denoiser took "
+            "out of the glass, on every pixel alike (0 = off), so that grain is no cue either way",
+        )
     if stage == "transdino":
         p.add_argument(
             "--bce-weight",
@@ -365,6 +373,7 @@ def _provenance(args: argparse.Namespace, summary: dict, val_path: Path) -> dict
         "background_negatives",
         "blur_sigma",
         "denoise",
+        "render_grain",
         "camera",
         "opaque_weight",
         "object_weight",

@@ -52,8 +52,10 @@ from ghost.pipeline import MASK_THRESHOLD  # validation cuts at the pipeline's d
 from ghost.train.augment import (
     CameraModel,
     TrainBatch,
+    add_render_grain,
     augment_batch,
     denoise_renders,
+    grain_bank,
     random_blur,
     resize_batch,
     simulate_camera,
@@ -139,11 +141,21 @@ class StageTask:
         config_overrides: dict[str, Any] | None = None,
         max_aspect: float | None = None,
         denoise: float = 0.0,
+        render_grain: float = 0.0,
         camera: CameraModel | None = None,
     ) -> None:
         self.train_data = {k: v for k, v in train.items() if k in FIELDS}
+        if not 0.0 <= render_grain <= 1.0:
+            raise ValueError(f"--render-grain is a probability in [0, 1], not {render_grain}")
+        if render_grain > 0 and denoise <= 0:
+            raise ValueError("--render-grain takes its grain from what --denoise removes: give --denoise too")
+        self.render_grain, self.grain_bank = render_grain, None
         if denoise > 0:
-            self.train_data["rgb"] = denoise_renders(self.train_data["rgb"], denoise)
+            raw = self.train_data["rgb"]
+            self.train_data["rgb"] = denoise_renders(raw, denoise)
+            if render_grain > 0:
+                bank_seed = torch.Generator().manual_seed(0)
+                self.grain_bank = grain_bank(raw, self.train_data["rgb"], self.train_data["mask"], bank_seed)
         self.camera = camera
         n = val["rgb"].shape[0] if val_limit is None else min(val_limit, val["rgb"].shape[0])
         self.val = resize_batch({k: decode(k, v[:n]) for k, v in val.items() if k in FIELDS}, size)
@@ -184,6 +196,8 @@ class StageTask:
         raw = {k: decode(k, v[indices]) for k, v in self.train_data.items()}
         augmented = augment_batch(raw, self.size, generator, min_crop=self.min_crop, max_aspect=self.max_aspect)
         b = self.stage_batch(TrainBatch.of(augmented), generator)
+        if self.grain_bank is not None:  # grain is part of the render, so it comes before the camera
+            b.rgb = add_render_grain(b.rgb, generator, self.grain_bank, self.render_grain)
         if self.camera is not None:
             b.rgb = simulate_camera(b.rgb, generator, self.camera)
         return b.to(self.device)
@@ -246,6 +260,9 @@ class TransDINOTask(StageTask):
     other way round: the training frames are denoised once (:func:`ghost.train.augment.denoise_renders`,
     strength ``denoise``), then every batch passes through a camera model that blurs, adds sensor
     noise to and JPEG-compresses every pixel alike (:func:`ghost.train.augment.simulate_camera`).
+    ``render_grain`` > 0 (with ``denoise``) gives that fraction of the frames, before the camera, the
+    grain the denoiser took out of the glass, on every pixel alike (:func:`ghost.train.augment.add_render_grain`),
+    so that renders which still have their grain are read as well as photos are.
     """
 
     stage = "transdino"
@@ -494,6 +511,7 @@ def make_task(args, train_cache, val_cache) -> StageTask:
         min_crop=args.min_crop,
         max_aspect=args.max_aspect,
         denoise=args.denoise,
+        render_grain=args.render_grain,
         camera=CameraModel() if args.camera else None,
     )
     if args.stage == "geosemtransnet":
