@@ -71,7 +71,9 @@ def test_render_grain_comes_from_the_glass_and_lands_on_every_pixel():
     glass = torch.zeros(2, 1, 32, 32, dtype=torch.uint8)
     glass[..., 8:24, 8:24] = 1
     noisy = clean.clone()
-    noisy[:, :, 8:24, 8:24] = (128 + 12 * torch.randn(2, 3, 16, 16, generator=generator)).round().clamp(0, 255).to(torch.uint8)
+    noisy[:, :, 8:24, 8:24] = (
+        (128 + 12 * torch.randn(2, 3, 16, 16, generator=generator)).round().clamp(0, 255).to(torch.uint8)
+    )
     noisy[:, :, :4, :4] = 250  # a table highlight the denoiser also removed: not grain of the glass
     bank = grain_bank(noisy, clean, glass, generator, size=256)
     assert bank.shape == (256, 3) and bank.dtype == torch.int16

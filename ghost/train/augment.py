@@ -188,8 +188,9 @@ def denoise_renders(colours: torch.Tensor, strength: float) -> torch.Tensor:
     return torch.from_numpy(out).permute(0, 3, 1, 2).contiguous()
 
 
-def grain_bank(raw: torch.Tensor, denoised: torch.Tensor, masks: torch.Tensor, generator: torch.Generator,
-               size: int = 1 << 20) -> torch.Tensor:
+def grain_bank(
+    raw: torch.Tensor, denoised: torch.Tensor, masks: torch.Tensor, generator: torch.Generator, size: int = 1 << 20
+) -> torch.Tensor:
     """(size, 3) int16 samples of the Monte Carlo grain the denoiser took out of the glass.
 
     ``raw`` and ``denoised`` are (N, 3, H, W) uint8 renders, ``masks`` (N, 1, H, W) their glass. The
