@@ -113,6 +113,24 @@ def test_camera_model_is_reproducible_and_can_be_switched_off():
     assert torch.equal(off, images)
 
 
+def test_camera_white_balance_and_exposure_shift_each_frame_by_one_gain_per_channel():
+    """A grey frame comes out a tint of one gain per channel: green changes only with exposure, red
+    and blue within the white-balance range, and a frame's pixels all alike."""
+    grey = torch.full((64, 3, 8, 8), 0.4)
+    camera = CameraModel(p=0.0, max_white_balance=0.2, max_exposure=0.5)
+    out = simulate_camera(grey, torch.Generator().manual_seed(0), camera)
+    assert torch.equal(out, out[..., :1, :1].expand_as(out))
+    gains = out[:, :, 0, 0] / 0.4
+    exposure = gains[:, 1]
+    assert 2**-0.5 - 1e-4 <= exposure.min() and exposure.max() <= 2**0.5 + 1e-4
+    assert exposure.std() > 0.1  # every frame its own exposure
+    balance = gains[:, [0, 2]] / exposure[:, None]
+    assert 0.8 - 1e-4 <= balance.min() and balance.max() <= 1.2 + 1e-4
+    assert (balance[:, 0] - balance[:, 1]).abs().max() > 0.2  # a tint, not a grey gain
+    plain = simulate_camera(grey, torch.Generator().manual_seed(0), CameraModel(p=0.0))
+    assert torch.equal(plain, grey)
+
+
 def test_wide_crops_squeeze_the_frame_as_the_pipeline_squeezes_a_16_9_photo():
     """With max_aspect 16/9 a crop can be wider than 4:3; resized to 4:3, a circle becomes taller
     than wide, and K follows the pixels: fx / fy falls from 1 to (4/3) / (16/9) = 0.75."""

@@ -168,34 +168,21 @@ def test_mono_fine_tuning_takes_the_architecture_of_the_weights_it_starts_from(f
         assert torch.equal(task.model.state_dict()[name], tensor), name
 
 
-def _fine_tune_shipped_transdino_args(size, config=None, **changes):
-    """`ghost train transdino`'s parsed arguments for `--backbone W --init W` with W the shipped weights
-    (``changes``: other options, another stage's included)."""
-    import argparse
-
+def _train_args(stage, size, *options, backbone=None):
+    """`ghost train STAGE --backbone B --init W OPTIONS` as the command's own parser reads it, so that
+    every other option has its default; W is the shipped weights directory, and B too unless given."""
     from ghost.checkpoint import DEFAULT_WEIGHTS_DIR
+    from ghost.cli import build_parser
 
-    options = dict(
-        stage="transdino",
-        backbone=DEFAULT_WEIGHTS_DIR,
-        init=DEFAULT_WEIGHTS_DIR,
-        transdecomp_run=None,
-        dafnet_run=None,
-        inputs="gt",
-        val_limit=None,
-        size="lite",
-        config=config,
-        min_crop=0.5,
-        bce_weight=1.0,
-        resolution=size,
-        background_negatives=0.0,
-        blur_sigma=0.0,
-        denoise=0.0,
-        render_grain=0.0,
-        camera=False,
-        max_aspect=None,
-    )
-    return argparse.Namespace(**{**options, **changes})
+    shipped = str(DEFAULT_WEIGHTS_DIR)
+    command = ["train", stage, "--data", "unused", "--out", "unused", "--resolution", f"{size[1]}x{size[0]}"]
+    command += ["--backbone", str(backbone or shipped), "--init", shipped, *options]
+    return build_parser().parse_args(command)
+
+
+def _fine_tune_shipped_transdino_args(size, *options):
+    """The TransDINO fine-tunes of docs/experiments.md: the shipped network, crops down to half the frame."""
+    return _train_args("transdino", size, "--min-crop", "0.5", "--bce-weight", "1", *options)
 
 
 def test_transdino_fine_tunes_from_the_shipped_weights_directory():
@@ -235,11 +222,26 @@ def test_render_grain_needs_the_grain_that_denoising_removes():
     size = (192, 256)
     val = encode_samples(open_dataset(SHARED_DATA / "synth-v1" / "val")[:2], size)
     with pytest.raises(ValueError, match="give --denoise too"):
-        make_task(_fine_tune_shipped_transdino_args(size, render_grain=0.5), val, val)
+        make_task(_fine_tune_shipped_transdino_args(size, "--render-grain", "0.5"), val, val)
     with pytest.raises(ValueError, match="probability"):
-        make_task(_fine_tune_shipped_transdino_args(size, render_grain=1.5, denoise=5.0), val, val)
-    task = make_task(_fine_tune_shipped_transdino_args(size, render_grain=0.5, denoise=5.0), val, val)
+        make_task(_fine_tune_shipped_transdino_args(size, "--render-grain", "1.5", "--denoise", "5"), val, val)
+    task = make_task(_fine_tune_shipped_transdino_args(size, "--render-grain", "0.5", "--denoise", "5"), val, val)
     assert task.grain_bank is not None and task.grain_bank.shape[1] == 3
+
+
+def test_camera_gains_are_options_of_the_camera_model():
+    """`--camera-white-balance` and `--camera-exposure` set the camera model's gains, and without
+    `--camera` they are refused rather than silently dropped."""
+    from ghost.train.cli import camera_model
+
+    size = (192, 256)
+    gains = ["--camera-white-balance", "0.2", "--camera-exposure", "0.6"]
+    camera = camera_model(_fine_tune_shipped_transdino_args(size, "--camera", *gains))
+    assert (camera.max_white_balance, camera.max_exposure) == (0.2, 0.6)
+    assert camera_model(_fine_tune_shipped_transdino_args(size, "--camera")).max_exposure == 0.0
+    assert camera_model(_fine_tune_shipped_transdino_args(size)) is None
+    with pytest.raises(SystemExit, match="give --camera too"):
+        camera_model(_fine_tune_shipped_transdino_args(size, *gains))
 
 
 def test_transdino_grows_an_image_guided_refinement_from_the_shipped_weights():
@@ -251,7 +253,7 @@ def test_transdino_grows_an_image_guided_refinement_from_the_shipped_weights():
 
     size = (192, 256)
     val = encode_samples(open_dataset(SHARED_DATA / "synth-v1" / "val")[:2], size)
-    task = make_task(_fine_tune_shipped_transdino_args(size, config=[("image_skip_channels", 8)]), val, val)
+    task = make_task(_fine_tune_shipped_transdino_args(size, "--config", "image_skip_channels=8"), val, val)
     backbone, networks, _ = load_stages(DEFAULT_WEIGHTS_DIR)
     shipped = networks["transdino"].eval()
 
@@ -376,14 +378,10 @@ def _stage_on_imagenet_backbone_args(stage, backbone_file, size):
     """`ghost train STAGE --backbone FILE --init W --transdecomp-run W` with W the shipped weights."""
     from ghost.checkpoint import DEFAULT_WEIGHTS_DIR
 
-    return _fine_tune_shipped_transdino_args(
-        size,
-        stage=stage,
-        backbone=backbone_file,
-        transdecomp_run=DEFAULT_WEIGHTS_DIR,
-        min_crop=0.75,
-        opaque_weight=30.0,
-    )
+    options = ["--transdecomp-run", str(DEFAULT_WEIGHTS_DIR), "--min-crop", "0.75"]
+    if stage == "geosemtransnet":
+        options += ["--opaque-weight", "30"]
+    return _train_args(stage, size, *options, backbone=backbone_file)
 
 
 @pytest.fixture(scope="module")

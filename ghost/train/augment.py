@@ -235,6 +235,12 @@ class CameraModel:
     and ``read`` in [0, ``max_read``] (x in [0, 1]), and is JPEG-compressed at a quality drawn from
     ``jpeg_quality``. Each step happens with probability ``p``. The defaults bracket an Intel
     RealSense D435's colour stream: about 1-4 grey levels of noise at mid-grey, quality 70-95 JPEGs.
+
+    Auto white balance and auto exposure leave each photo's colours and brightness off by a gain that
+    depends on the scene. With ``max_white_balance`` w > 0, every frame's red and blue channels are
+    scaled by gains drawn in [1 - w, 1 + w] (green kept); with ``max_exposure`` e > 0, the whole frame
+    by 2**u, u drawn in [-e, e] stops. Both come first, as in a camera, and are off by default, so that
+    a run without them draws the same random numbers as before they existed.
     """
 
     max_blur: float = 1.0
@@ -242,6 +248,8 @@ class CameraModel:
     max_read: float = 1e-4
     jpeg_quality: tuple[int, int] = (60, 95)
     p: float = 0.8
+    max_white_balance: float = 0.0
+    max_exposure: float = 0.0
 
 
 def simulate_camera(images: torch.Tensor, generator: torch.Generator, camera: CameraModel) -> torch.Tensor:
@@ -252,6 +260,8 @@ def simulate_camera(images: torch.Tensor, generator: torch.Generator, camera: Ca
     for image in images:
         r = torch.rand(6, generator=generator).tolist()
         x = image[None]
+        if camera.max_white_balance > 0 or camera.max_exposure > 0:
+            x = _camera_gains(x, generator, camera)
         if r[0] < camera.p:
             x = gaussian_blur(x, r[1] * camera.max_blur)
         if r[2] < camera.p:
@@ -265,6 +275,14 @@ def simulate_camera(images: torch.Tensor, generator: torch.Generator, camera: Ca
             x = torch.from_numpy(rgb).permute(2, 0, 1)[None].float() / 255
         out.append(x)
     return torch.cat(out)
+
+
+def _camera_gains(image: torch.Tensor, generator: torch.Generator, camera: CameraModel) -> torch.Tensor:
+    """(1, 3, H, W) ``image`` times one draw of ``camera``'s white-balance and exposure gains."""
+    red, blue, stops = (2 * torch.rand(3, generator=generator) - 1).tolist()
+    w = camera.max_white_balance
+    gains = torch.tensor([1 + w * red, 1.0, 1 + w * blue]) * 2 ** (camera.max_exposure * stops)
+    return (image * gains.view(1, 3, 1, 1)).clamp(0, 1)
 
 
 def random_blur(images: torch.Tensor, generator: torch.Generator, max_sigma: float) -> torch.Tensor:

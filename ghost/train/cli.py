@@ -145,6 +145,21 @@ def _add_augmentation_arguments(p: argparse.ArgumentParser, stage: str) -> None:
         help="pass every training image through a camera model (blur, sensor noise, JPEG) applied "
         "to every pixel alike (ghost.train.augment.CameraModel)",
     )
+    p.add_argument(
+        "--camera-white-balance",
+        type=float,
+        default=0.0,
+        metavar="W",
+        help="with --camera: scale each frame's red and blue by gains in [1 - W, 1 + W], as auto white "
+        "balance leaves a photo (0 = off)",
+    )
+    p.add_argument(
+        "--camera-exposure",
+        type=float,
+        default=0.0,
+        metavar="STOPS",
+        help="with --camera: scale each frame by 2**u, u in [-STOPS, STOPS], as auto exposure leaves a photo (0 = off)",
+    )
     if stage == "mono":
         p.add_argument(
             "--letterbox",
@@ -375,6 +390,8 @@ def _provenance(args: argparse.Namespace, summary: dict, val_path: Path) -> dict
         "denoise",
         "render_grain",
         "camera",
+        "camera_white_balance",
+        "camera_exposure",
         "opaque_weight",
         "object_weight",
         "min_crop",
@@ -393,12 +410,23 @@ def _provenance(args: argparse.Namespace, summary: dict, val_path: Path) -> dict
     return provenance
 
 
+def camera_model(args):
+    """The camera model ``--camera`` and its options describe, or None without ``--camera``."""
+    from ghost.train.augment import CameraModel
+
+    gains = {"max_white_balance": args.camera_white_balance, "max_exposure": args.camera_exposure}
+    if not args.camera:
+        if any(gains.values()):
+            raise SystemExit("--camera-white-balance and --camera-exposure change the camera model: give --camera too")
+        return None
+    return CameraModel(**gains)
+
+
 def _make_task(args, train_cache, val_cache):
     if args.stage == "mono":
         import dataclasses
 
         from ghost.downstream.mono import MonoLiteConfig
-        from ghost.train.augment import CameraModel
         from ghost.train.mono_task import MonoTask
 
         overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in dict(args.config or []).items()}
@@ -420,7 +448,7 @@ def _make_task(args, train_cache, val_cache):
             object_weight=args.object_weight,
             max_aspect=args.max_aspect,
             letterbox=args.letterbox,
-            camera=CameraModel() if args.camera else None,
+            camera=camera_model(args),
         )
         if initial is not None:
             task.model.load_state_dict(initial.state_dict())

@@ -61,6 +61,7 @@ from ghost.train.augment import (
     simulate_camera,
 )
 from ghost.train.cache import decode
+from ghost.train.cli import camera_model
 
 FIELDS = ("rgb", "mask", "normals", "background", "opaque_rgb", "K")
 
@@ -512,7 +513,7 @@ def make_task(args, train_cache, val_cache) -> StageTask:
         max_aspect=args.max_aspect,
         denoise=args.denoise,
         render_grain=args.render_grain,
-        camera=CameraModel() if args.camera else None,
+        camera=camera_model(args),
     )
     if args.stage == "geosemtransnet":
         kwargs["opaque_weight"] = args.opaque_weight
