@@ -239,8 +239,8 @@ class CameraModel:
     Auto white balance and auto exposure leave each photo's colours and brightness off by a gain that
     depends on the scene. With ``max_white_balance`` w > 0, every frame's red and blue channels are
     scaled by gains drawn in [1 - w, 1 + w] (green kept); with ``max_exposure`` e > 0, the whole frame
-    by 2**u, u drawn in [-e, e] stops. Both come first, as in a camera, and are off by default, so that
-    a run without them draws the same random numbers as before they existed.
+    by 2**u, u drawn in [-e, e] stops. Both come before the other steps. They are off by default, and
+    off they draw no random numbers, so that the recipes in docs/experiments.md still reproduce.
     """
 
     max_blur: float = 1.0
