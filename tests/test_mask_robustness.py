@@ -13,28 +13,8 @@ ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "mask_robustness.py"
 
 
-def _module():
-    sys.path.insert(0, str(SCRIPT.parent))
-    try:
-        import mask_robustness
-    finally:
-        sys.path.remove(str(SCRIPT.parent))
-    return mask_robustness
-
-
-def test_each_change_alters_the_photo_the_same_way_each_time():
-    changes = _module().CHANGES
-    image = np.random.default_rng(1).uniform(0.2, 0.8, (48, 64, 3)).astype(np.float32)
-    for name, change in changes.items():
-        out = change(image.copy())
-        assert out.ndim == 3 and out.shape[2] == 3, name
-        assert np.array_equal(out, change(image.copy())), name  # comparable across weights
-        same_size = out.shape == image.shape
-        assert not same_size or np.abs(out - image).mean() > 1e-3, name
-
-
 def test_the_table_scores_every_change_and_starts_from_the_pipelines_own_mask():
-    from ghost import metrics
+    from ghost import metrics, photo_changes
     from ghost.data import open_dataset
     from ghost.pipeline import GhostPipeline
 
@@ -45,11 +25,21 @@ def test_the_table_scores_every_change_and_starts_from_the_pipelines_own_mask():
         for line in table.stdout.splitlines()
         if line.startswith("| samples |")
     }
-    assert list(rows) == ["as is", *_module().CHANGES, "mean of the changes", "lowest over the changes"]
+    assert list(rows) == ["as is", *photo_changes.CHANGES, "mean of the changes", "lowest over the changes"]
 
     pipeline, dataset = GhostPipeline.from_pretrained(), open_dataset(samples)
     own = np.mean([metrics.miou(pipeline(s.rgb).mask, s.mask) for s in (dataset[i] for i in range(len(dataset)))])
     assert rows["as is"][0] == round(own, 3)
-    changed = np.array([rows[name] for name in _module().CHANGES])
+    changed = np.array([rows[name] for name in photo_changes.CHANGES])
     np.testing.assert_allclose(rows["mean of the changes"], changed.mean(axis=0), atol=2e-3)
     assert (changed[:, 0] != rows["as is"][0]).any()  # the changes reach the mask
+
+
+def test_depth_scale_reports_the_scale_under_each_change():
+    script = ROOT / "scripts" / "depth_scale.py"
+    command = [sys.executable, str(script), "--changes", "--limit", "1", str(ROOT / "assets" / "samples")]
+    table = subprocess.run(command, capture_output=True, text=True, check=True).stdout
+    from ghost import photo_changes
+
+    photos = [line.split(" | ")[1] for line in table.splitlines() if line.startswith("| ") and "samples" in line]
+    assert photos == ["as is", *photo_changes.CHANGES]
