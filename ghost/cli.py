@@ -153,6 +153,7 @@ def cmd_convert(args: argparse.Namespace) -> int:
 
 def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
     """The flags of ``ghost eval``."""
+    from ghost import photo_changes
     from ghost.evaluate import ALIGNMENTS, GT_NORMALS
 
     parser.add_argument("--data", type=Path, required=True, help="dataset folder (ClearGrasp, synth-v1, ...)")
@@ -171,6 +172,13 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
         default=0.0,
         metavar="PIXELS",
         help="blur every input photo by a Gaussian of this sigma first (robustness to a render's noise)",
+    )
+    parser.add_argument(
+        "--change",
+        choices=tuple(photo_changes.CHANGES),
+        metavar="CHANGE",
+        help="change every photo, the painted twin's too, as other camera settings would first: "
+        f"{', '.join(photo_changes.CHANGES)} (ghost.photo_changes)",
     )
     parser.add_argument("--limit", type=int, help="score only the first N frames")
     parser.add_argument("--every", type=int, default=1, metavar="N",
@@ -225,7 +233,8 @@ def run_eval_command(args: argparse.Namespace) -> int:
             data, depth_model, pipeline, out,
             ablate=args.ablate, limit=args.limit, align=getattr(args, "align", "scale_shift"),
             gt_normals=getattr(args, "gt_normals", "stored"), gt_mask=getattr(args, "gt_mask", False),
-            input_blur=getattr(args, "blur", 0.0), shard=shard, resume=getattr(args, "resume", False),
+            input_blur=getattr(args, "blur", 0.0), input_change=getattr(args, "change", None), shard=shard,
+            resume=getattr(args, "resume", False),
         )  # fmt: skip
     except (FileNotFoundError, ValueError) as error:
         print(f"ghost eval: {error}", file=sys.stderr)

@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from ghost import geometry, metrics
+from ghost import geometry, metrics, photo_changes
 from ghost.data import Sample, open_dataset
 from ghost.data.io import strict_json
 from ghost.downstream.base import DepthModel, DepthPrediction
@@ -98,6 +98,7 @@ def evaluate(
     gt_normals: str = "stored",
     gt_mask: bool = False,
     input_blur: float = 0.0,
+    input_change: str | None = None,
     shard: tuple[int, int] = (0, 1),
     resume: bool = False,
     progress: bool = True,
@@ -120,6 +121,9 @@ def evaluate(
         input_blur: blur every photo by a Gaussian of this many pixels before anything sees it (raw
             and GHOST rows alike; the opaque row is left sharp): how much of the result rests on the
             fine grain of the frames, such as a render's Monte Carlo noise, that a real photo lacks.
+        input_change: a change of ``ghost.photo_changes.CHANGES`` (another exposure, white balance,
+            JPEG...) made to every photo first, the painted twin's included: the same scene taken with
+            other camera settings. A change of size scores at the new size, the truth resized with it.
         shard: (i, n) scores every n-th frame from the i-th; ``merge`` combines the n outputs.
         resume: keep the frames ``out`` already has (a run that was killed) and score the rest.
         progress: show a progress bar on stderr.
@@ -128,12 +132,14 @@ def evaluate(
         raise ValueError(f"unknown alignment {align!r}; choose one of {', '.join(ALIGNMENTS)}")
     if gt_normals not in GT_NORMALS:
         raise ValueError(f"unknown gt_normals {gt_normals!r}; choose one of {', '.join(GT_NORMALS)}")
+    if input_change is not None and input_change not in photo_changes.CHANGES:
+        raise ValueError(f"unknown change {input_change!r}; choose one of {', '.join(photo_changes.CHANGES)}")
     frames = open_dataset(data) if isinstance(data, (str, Path)) else data
     frames = frames[:limit] if limit is not None else frames
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     frame_options = dict(ablate=ablate, align=align, normal_baseline=normal_baseline, gt_normals=gt_normals,
-                         gt_mask=gt_mask, input_blur=input_blur)  # fmt: skip
+                         gt_mask=gt_mask, input_blur=input_blur, input_change=input_change)  # fmt: skip
     info = RunInfo(
         frames=len(frames), shard=(int(shard[0]), int(shard[1])),
         model=getattr(depth_model, "name", type(depth_model).__name__), options=frame_options,
@@ -257,6 +263,8 @@ def summary_notes(info: RunInfo, failures: Sequence[tuple[str, str]]) -> list[st
         notes.append("GHOST was given each frame's ground-truth mask (TransDINO replaced by the truth).")
     if options["input_blur"] > 0:
         notes.append(f"Every input photo was blurred by a Gaussian of sigma {options['input_blur']:g} px first.")
+    if options.get("input_change"):
+        notes.append(f"Every photo, the painted twin's too, was changed by `{options['input_change']}` first.")
     notes += [f"Skipped {name}: {reason}" for name, reason in failures]
     if info.untrained:
         notes.append("The GHOST weights are untrained (random): the GHOST rows are meaningless.")
@@ -274,6 +282,7 @@ def evaluate_frame(
     gt_normals: str = "stored",
     gt_mask: bool = False,
     input_blur: float = 0.0,
+    input_change: str | None = None,
 ) -> tuple[dict[str, RowScore], dict[str, dict[str, float]]]:
     """One frame: {row: its RowScore} and {stage: metrics} (see ``evaluate``)."""
     missing = [f for f in ("rgb", "depth", "mask", "K") if getattr(sample, f) is None]
@@ -283,6 +292,8 @@ def evaluate_frame(
         from scipy import ndimage
 
         sample = sample.replace(rgb=ndimage.gaussian_filter(sample.rgb, (input_blur, input_blur, 0), mode="reflect"))
+    if input_change is not None:
+        sample = changed_sample(sample, input_change)
     h, w = sample.size
     baseline = normal_baseline or geometry.normal_baseline(h, w)
     if gt_normals == "depth":
@@ -305,6 +316,18 @@ def evaluate_frame(
         prediction = depth_model.predict(image, K=sample.K, key=f"{sample.name}/{row}")
         scored[row] = score_prediction(prediction, sample, align=align, normal_baseline=baseline)
     return scored, ({} if layers is None else stage_metrics(layers, sample))
+
+
+def changed_sample(sample: Sample, change: str) -> Sample:
+    """``sample`` taken with other camera settings: its photo and painted twin changed alike by
+    ``change``; when the change resizes them, the truth is resized to match, K with it."""
+    changed = {"rgb": photo_changes.apply(change, sample.rgb)[0]}
+    if sample.opaque_rgb is not None:
+        changed["opaque_rgb"] = photo_changes.apply(change, sample.opaque_rgb)[0]
+    size = changed["rgb"].shape[:2]
+    if size != sample.size:
+        sample = sample.resized(*size)
+    return sample.replace(**changed)
 
 
 def score_prediction(

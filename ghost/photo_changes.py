@@ -32,27 +32,33 @@ def _half_size(image: np.ndarray) -> np.ndarray:
 
 
 # Each change takes an (H, W, 3) float32 image in [0, 1]; its result is clipped back there by apply().
+# The names are command-line words (`ghost eval --change`): exposure and contrast are gains, gamma a
+# power of the values, the white balances gains on red and blue, jpeg-30 the quality, noise-6 a
+# Gaussian of 6 grey levels, blur-1.5 a Gaussian of sigma 1.5 px.
 CHANGES: dict[str, Callable[[np.ndarray], np.ndarray]] = {
-    "exposure x0.6": lambda x: x * 0.6,
-    "exposure x1.4": lambda x: x * 1.4,
-    "gamma 0.7": lambda x: x**0.7,
-    "gamma 1.4": lambda x: x**1.4,
-    "warm white balance": lambda x: x * np.float32([1.15, 1.0, 0.85]),
-    "cool white balance": lambda x: x * np.float32([0.85, 1.0, 1.15]),
-    "contrast x0.6": lambda x: 0.5 + (x - 0.5) * 0.6,
-    "JPEG quality 30": lambda x: _jpeg(x, 30),
-    "sensor noise 6/255": lambda x: _noise(x, 6 / 255),
-    "half size": _half_size,
-    "blur 1.5 px": lambda x: cv2.GaussianBlur(x, (0, 0), 1.5),
+    "exposure-x0.6": lambda x: x * 0.6,
+    "exposure-x1.4": lambda x: x * 1.4,
+    "gamma-0.7": lambda x: x**0.7,
+    "gamma-1.4": lambda x: x**1.4,
+    "warm-white-balance": lambda x: x * np.float32([1.15, 1.0, 0.85]),
+    "cool-white-balance": lambda x: x * np.float32([0.85, 1.0, 1.15]),
+    "contrast-x0.6": lambda x: 0.5 + (x - 0.5) * 0.6,
+    "jpeg-30": lambda x: _jpeg(x, 30),
+    "noise-6": lambda x: _noise(x, 6 / 255),
+    "half-size": _half_size,
+    "blur-1.5": lambda x: cv2.GaussianBlur(x, (0, 0), 1.5),
     "greyscale": lambda x: np.repeat(cv2.cvtColor(x, cv2.COLOR_RGB2GRAY)[..., None], 3, axis=-1),
 }
 
 
+AS_IS = "as-is"
+
+
 def apply(name: str, rgb: np.ndarray, K: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
     """``rgb`` ((H, W, 3), uint8 or float in [0, 1]) after the change ``name``, as float32 in [0, 1],
-    and ``K`` scaled with the image when the change resizes it ("as is" changes nothing)."""
+    and ``K`` scaled with the image when the change resizes it ("as-is" changes nothing)."""
     image = np.ascontiguousarray(rgb, dtype=np.float32) / (255 if rgb.dtype == np.uint8 else 1)
-    if name == "as is":
+    if name == AS_IS:
         return image, K
     if name not in CHANGES:
         raise ValueError(f"unknown change {name!r}; the changes: {', '.join(CHANGES)}")

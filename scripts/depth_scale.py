@@ -28,9 +28,11 @@ from ghost.data import open_dataset
 from ghost.downstream import get_depth_model
 
 
-def median_depths(data: Path, model, limit: int | None = None, change: str = "as is") -> tuple[np.ndarray, np.ndarray]:
+def median_depths(
+    data: Path, model, limit: int | None = None, change: str = photo_changes.AS_IS
+) -> tuple[np.ndarray, np.ndarray]:
     """(true, predicted) median depth of each frame, over the valid pixels outside the mask, with each
-    photo first changed by ``change`` (one of ``ghost.photo_changes.CHANGES``, or "as is")."""
+    photo first changed by ``change`` (one of ``ghost.photo_changes.CHANGES``, or "as-is")."""
     true, predicted = [], []
     dataset = open_dataset(data)
     for index in range(len(dataset) if limit is None else min(limit, len(dataset))):
@@ -58,7 +60,7 @@ def main() -> None:
     )
     print(f"| {columns} |\n|---|---|---:|---:|---|---|---|")
     for data in args.data:
-        for change in ("as is", *(photo_changes.CHANGES if args.changes else ())):
+        for change in (photo_changes.AS_IS, *(photo_changes.CHANGES if args.changes else ())):
             true, predicted = median_depths(data, model, args.limit, change)
             ratios = predicted / true
             spread = [f"{np.median(d):.2f} ({d.min():.2f}-{d.max():.2f})" for d in (true, predicted)]

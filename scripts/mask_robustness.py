@@ -23,8 +23,8 @@ from ghost.pipeline import GhostPipeline
 
 
 def mask_scores(pipeline: GhostPipeline, data: Path) -> dict[str, np.ndarray]:
-    """Per change ("as is" first), the (frames, 3) mIoU, precision and recall of the frames with a mask."""
-    scores: dict[str, list] = {name: [] for name in ("as is", *photo_changes.CHANGES)}
+    """Per change ("as-is" first), the (frames, 3) mIoU, precision and recall of the frames with a mask."""
+    scores: dict[str, list] = {name: [] for name in (photo_changes.AS_IS, *photo_changes.CHANGES)}
     dataset = open_dataset(data)
     for index in range(len(dataset)):
         sample = dataset[index]

@@ -14,7 +14,7 @@ from ghost.cli import add_eval_arguments, run_eval_command
 from ghost.data import open_dataset
 from ghost.data.io import write_depth
 from ghost.downstream import get_depth_model
-from ghost.evaluate import ABLATIONS, evaluate
+from ghost.evaluate import ABLATIONS, changed_sample, evaluate
 from ghost.layers import GhostLayers
 
 
@@ -262,3 +262,31 @@ def test_a_killed_run_resumed_equals_one_run(synth_val_dir, tmp_path):
     fewer = [*command, "--limit", "5", "--out", str(out), "--resume"]  # the last --limit counts
     other = subprocess.run(fewer, capture_output=True, text=True)
     assert other.returncode == 2 and "holds another run" in other.stderr
+
+
+def test_a_camera_change_reaches_every_photo_and_a_resize_takes_the_truth_along(synth_val_dir, tmp_path):
+    """--change exposure-x0.6: the embedded GHOST-lite and mono-lite see darker photos, the painted
+    twin's too, and the table says so; --change half-size scores at half the size, K halved with it."""
+    parser = argparse.ArgumentParser()
+    add_eval_arguments(parser)
+    summaries = {}
+    for change in (None, "exposure-x0.6", "half-size"):
+        out = tmp_path / f"eval-{change}"
+        options = [] if change is None else ["--change", change]
+        args = parser.parse_args(["--data", str(synth_val_dir), "--depth", "mono-lite", "--limit", "2", *options,
+                                  "--out", str(out)])  # fmt: skip
+        assert run_eval_command(args) == 0
+        summaries[change] = json.loads((out / "summary.json").read_text())
+        if change is not None:
+            assert f"changed by `{change}` first" in (out / "summary.md").read_text()
+    for row in ("raw", "ghost", "opaque"):
+        assert summaries["exposure-x0.6"][row]["rmse"] != summaries[None][row]["rmse"], row
+    assert summaries["half-size"]["raw"]["rmse"] != summaries[None]["raw"]["rmse"]
+    sample = open_dataset(synth_val_dir)[0]
+    half = changed_sample(sample, "half-size")
+    h, w = sample.size
+    assert half.size == (h // 2, w // 2) and half.depth.shape == half.mask.shape == (h // 2, w // 2)
+    np.testing.assert_allclose(half.K[:2, :2], sample.K[:2, :2] / 2)
+    assert half.opaque_rgb.shape == half.rgb.shape
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--data", str(synth_val_dir), "--change", "sepia"])

@@ -1,5 +1,5 @@
 """scripts/mask_robustness.py with the embedded weights on the bundled frames: every change is a
-real change of the photo, and the table's "as is" row is the pipeline's own mask."""
+real change of the photo, and the table's "as-is" row is the pipeline's own mask."""
 
 from __future__ import annotations
 
@@ -25,14 +25,14 @@ def test_the_table_scores_every_change_and_starts_from_the_pipelines_own_mask():
         for line in table.stdout.splitlines()
         if line.startswith("| samples |")
     }
-    assert list(rows) == ["as is", *photo_changes.CHANGES, "mean of the changes", "lowest over the changes"]
+    assert list(rows) == ["as-is", *photo_changes.CHANGES, "mean of the changes", "lowest over the changes"]
 
     pipeline, dataset = GhostPipeline.from_pretrained(), open_dataset(samples)
     own = np.mean([metrics.miou(pipeline(s.rgb).mask, s.mask) for s in (dataset[i] for i in range(len(dataset)))])
-    assert rows["as is"][0] == round(own, 3)
+    assert rows["as-is"][0] == round(own, 3)
     changed = np.array([rows[name] for name in photo_changes.CHANGES])
     np.testing.assert_allclose(rows["mean of the changes"], changed.mean(axis=0), atol=2e-3)
-    assert (changed[:, 0] != rows["as is"][0]).any()  # the changes reach the mask
+    assert (changed[:, 0] != rows["as-is"][0]).any()  # the changes reach the mask
 
 
 def test_depth_scale_reports_the_scale_under_each_change():
@@ -42,4 +42,4 @@ def test_depth_scale_reports_the_scale_under_each_change():
     from ghost import photo_changes
 
     photos = [line.split(" | ")[1] for line in table.splitlines() if line.startswith("| ") and "samples" in line]
-    assert photos == ["as is", *photo_changes.CHANGES]
+    assert photos == ["as-is", *photo_changes.CHANGES]

@@ -21,11 +21,11 @@ def test_each_change_alters_the_photo_the_same_way_each_time():
 def test_a_uint8_photo_is_brought_to_unit_floats_and_k_follows_a_resize():
     photo = np.full((48, 64, 3), 255, np.uint8)
     K = np.array([[50.0, 0, 31.5], [0, 50.0, 23.5], [0, 0, 1]])
-    same, same_K = photo_changes.apply("as is", photo, K)
+    same, same_K = photo_changes.apply("as-is", photo, K)
     assert same.dtype == np.float32 and same.max() == 1.0 and same_K is K
-    small, small_K = photo_changes.apply("half size", photo, K)
+    small, small_K = photo_changes.apply("half-size", photo, K)
     assert small.shape == (24, 32, 3)
     np.testing.assert_allclose(small_K[:2], K[:2] / 2)
-    assert photo_changes.apply("exposure x0.6", photo, K)[1] is K
+    assert photo_changes.apply("exposure-x0.6", photo, K)[1] is K
     with pytest.raises(ValueError, match="unknown change 'sepia'"):
         photo_changes.apply("sepia", photo)
