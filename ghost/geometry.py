@@ -40,6 +40,20 @@ def intrinsics_from_fov(width: int, height: int, fov_x: float, fov_y: float | No
     return intrinsics_matrix(fx, fy, (width - 1) / 2, (height - 1) / 2)
 
 
+FULL_FRAME_DIAGONAL_MM = math.hypot(36.0, 24.0)
+
+
+def intrinsics_from_35mm(width: int, height: int, focal_35mm: float) -> np.ndarray:
+    """K from a focal length in 35 mm equivalent (EXIF FocalLengthIn35mmFilm), square pixels, centred.
+
+    The equivalent focal length is defined on the diagonal: it is the focal length that gives a
+    36x24 mm frame the photo's diagonal field of view, so f in pixels = f35 / 43.27 mm * the
+    photo's diagonal in pixels, whatever its aspect or orientation.
+    """
+    f = focal_35mm / FULL_FRAME_DIAGONAL_MM * math.hypot(width, height)
+    return intrinsics_matrix(f, f, (width - 1) / 2, (height - 1) / 2)
+
+
 def intrinsics_from_yaml(path: str | Path, *, image_size: tuple[int, int] | None = None) -> np.ndarray:
     """K from a ClearGrasp ``camera_intrinsics.yaml`` (keys fx, fy, cx, cy, optional xres, yres).
 

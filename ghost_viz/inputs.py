@@ -64,6 +64,7 @@ class Header(NamedTuple):
     channels: int
     bytes_per_sample: int
     orientation: int = 1  # EXIF's (1-8) for JPEG/WEBP: how the stored pixels are turned for display
+    focal_35mm: float | None = None  # EXIF's FocalLengthIn35mmFilm (mm), as phones and most cameras write it
 
     @property
     def decoded_bytes(self) -> int:
@@ -76,6 +77,7 @@ class Photo(NamedTuple):
     rgb: np.ndarray  # float32 (h, w, 3) in [0, 1], longer side at most the working size
     original_size: tuple[int, int]  # (H, W) as uploaded, after the EXIF orientation
     notes: list[str]
+    K: np.ndarray | None = None  # at the working size, from the EXIF focal length when the file has one
 
 
 def sniff(data: bytes) -> Kind | None:
@@ -220,7 +222,8 @@ def raster_header(data: bytes, kind: Kind, name: str) -> Header:
     except (OSError, SyntaxError, ValueError) as error:
         raise UploadError(f"{name} is not a readable {kind.upper()} image: {error}") from error
     width, height = image.size
-    return Header(width, height, max(len(image.getbands()), 3), 1, _exif_orientation(image))
+    orientation, focal_35mm = _exif_camera(image)
+    return Header(width, height, max(len(image.getbands()), 3), 1, orientation, focal_35mm)
 
 
 def read_header(data: bytes, kind: Kind, name: str) -> Header:
@@ -273,12 +276,20 @@ def _decode_raster(data: bytes, kind: Kind, name: str, header: Header, max_side:
     return np.asarray(image)
 
 
-def _exif_orientation(image) -> int:
-    """The EXIF orientation tag (1-8) a phone wrote in a lazily opened Pillow image, 1 when there is none."""
+def _exif_camera(image) -> tuple[int, float | None]:
+    """(orientation 1-8, focal length in 35 mm equivalent or None) from the EXIF block a phone wrote in
+    a lazily opened Pillow image; a missing or broken block gives (1, None): the photo as stored, and
+    no focal length."""
     try:
-        return int(image.getexif().get(0x0112, 1))
-    except Exception:  # a broken EXIF block leaves the photo as stored
-        return 1
+        exif = image.getexif()
+        orientation = int(exif.get(0x0112, 1))
+    except Exception:
+        return 1, None
+    try:
+        focal = float(exif.get_ifd(0x8769).get(0xA405, 0))  # FocalLengthIn35mmFilm, in the Exif sub-IFD
+    except Exception:
+        focal = 0.0
+    return orientation, focal if math.isfinite(focal) and focal > 0 else None
 
 
 def _orient(array: np.ndarray, orientation: int) -> np.ndarray:
@@ -372,7 +383,24 @@ def decode_image(data: bytes, name: str, max_side: int = MAX_WORK_SIDE) -> Photo
         rgb = _to_rgb(_shrink(raw, max_side), name)
     if rgb.shape[:2] != tuple(original):
         notes.append(f"{original[1]}x{original[0]} photo shrunk to {rgb.shape[1]}x{rgb.shape[0]} for the models")
-    return Photo(rgb, tuple(original), notes)
+    return Photo(rgb, tuple(original), notes, _exif_intrinsics(header, rgb.shape[:2], name, notes))
+
+
+def _exif_intrinsics(header: Header, size: tuple[int, int], name: str, notes: list[str]) -> np.ndarray | None:
+    """K at the working ``size`` from the photo's EXIF focal length, or None; a focal length no
+    camera has (a field of view outside validate_intrinsics' range) is left out, with a note."""
+    if header.focal_35mm is None:
+        return None
+    h, w = size
+    K = geometry.intrinsics_from_35mm(w, h, header.focal_35mm)
+    try:
+        K = validate_intrinsics(K, size, name)
+    except UploadError as error:
+        notes.append(f"EXIF focal length {header.focal_35mm:g} mm (35 mm equivalent) not used: {error}")
+        return None
+    fov = math.degrees(2 * math.atan(w / 2 / K[0, 0]))
+    notes.append(f"intrinsics from EXIF: {header.focal_35mm:g} mm in 35 mm equivalent, {fov:.0f} degrees across")
+    return K
 
 
 def decode_mask(data: bytes, name: str) -> np.ndarray:

@@ -260,7 +260,10 @@ class Tab:
         photo = self._decode(stem, lambda: decode_image(content, stem))
         decoded = time.perf_counter() - t0
         self.state.set_input(
-            Sample(name=stem, rgb=photo.rgb), source="upload", notes=photo.notes, original_size=photo.original_size
+            Sample(name=stem, rgb=photo.rgb, K=photo.K),
+            source="upload",
+            notes=photo.notes,
+            original_size=photo.original_size,
         )
         self.request_run(t0=t0, extra={"decode": decoded})
 

@@ -30,7 +30,7 @@ def _rgb8(h: int = 24, w: int = 32) -> np.ndarray:
 @pytest.mark.parametrize("fmt", ["PNG", "JPEG", "WEBP"])
 def test_photo_formats_decode_to_unit_rgb(fmt):
     data = _pil_bytes(Image.fromarray(_rgb8()), fmt, **({"quality": 95} if fmt != "PNG" else {}))
-    rgb, _, notes = inputs.decode_image(data, f"x.{fmt.lower()}")
+    rgb, _, notes, _ = inputs.decode_image(data, f"x.{fmt.lower()}")
     assert rgb.shape == (24, 32, 3) and rgb.dtype == np.float32
     assert 0.0 <= rgb.min() and rgb.max() <= 1.0
     if fmt == "PNG":
@@ -66,11 +66,35 @@ def test_exif_orientation_is_applied_once():
     assert rgb.shape == (40, 20, 3)
 
 
+def _phone_jpeg(h: int, w: int, focal_35mm: float | None, orientation: int = 1) -> bytes:
+    exif = Image.Exif()
+    exif[0x0112] = orientation
+    if focal_35mm is not None:
+        exif.get_ifd(0x8769)[0xA405] = focal_35mm  # FocalLengthIn35mmFilm, where phones write it
+    return _pil_bytes(Image.fromarray(_rgb8(h, w)), "JPEG", exif=exif)
+
+
+def test_the_exif_focal_length_gives_the_photo_its_intrinsics():
+    """26 mm in 35 mm equivalent (a phone's main camera) on a 4:3 photo: the diagonal field of view of
+    a 36x24 frame, kept through the working-size shrink and a quarter turn; none without the tag."""
+    diagonal_fov = 2 * np.arctan(np.hypot(36, 24) / 2 / 26)
+    for orientation, (h, w) in ((1, (300, 400)), (6, (400, 300))):
+        photo = inputs.decode_image(_phone_jpeg(300, 400, 26, orientation), "phone.jpg", max_side=200)
+        assert photo.rgb.shape[:2] == (h // 2, w // 2)
+        K = photo.K
+        assert K[0, 0] == K[1, 1] and (K[0, 2], K[1, 2]) == ((w // 2 - 1) / 2, (h // 2 - 1) / 2)
+        assert 2 * np.arctan(np.hypot(w // 2, h // 2) / 2 / K[0, 0]) == pytest.approx(diagonal_fov)
+        assert any("intrinsics from EXIF: 26 mm" in note for note in photo.notes)
+    assert inputs.decode_image(_phone_jpeg(30, 40, None), "plain.jpg").K is None
+    odd = inputs.decode_image(_phone_jpeg(30, 40, 60000), "odd.jpg")  # 60 m: under 1 degree across
+    assert odd.K is None and any("not used" in note for note in odd.notes)
+
+
 def test_exr_photo_is_tone_mapped(tmp_path):
     from ghost.data.io import write_depth
 
     path = write_depth(tmp_path / "grey.exr", np.full((18, 24), 0.5, np.float32))
-    rgb, _, notes = inputs.decode_image(path.read_bytes(), "grey.exr")
+    rgb, _, notes, _ = inputs.decode_image(path.read_bytes(), "grey.exr")
     assert rgb.shape == (18, 24, 3)
     np.testing.assert_allclose(rgb, 1.055 * 0.5 ** (1 / 2.4) - 0.055, atol=1e-3)  # sRGB of linear 0.5
     assert any("sRGB" in n for n in notes)

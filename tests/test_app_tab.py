@@ -67,6 +67,22 @@ def test_photo_upload_runs_and_shows_everything(tab):
     assert tab.recording.path.is_file() and tab.recording.path.stat().st_size > 10_000
 
 
+def test_a_phone_photo_brings_its_exif_focal_length_to_the_clouds(tab):
+    """A JPEG whose EXIF says 26 mm (35 mm equivalent) is back-projected with that camera, not the
+    FOV slider's, and the user is told where K came from."""
+    exif = Image.Exif()
+    exif.get_ifd(0x8769)[0xA405] = 26
+    buffer = io.BytesIO()
+    Image.fromarray(np.random.default_rng(3).integers(0, 256, (60, 80, 3), dtype=np.uint8)).save(
+        buffer, "JPEG", exif=exif
+    )
+    _upload(tab, tab.panels.input.photo, "phone.jpg", buffer.getvalue(), tab._guarded(tab.on_photo))
+    result = tab.state.result
+    assert result.K_source == "frame"
+    assert result.K[0, 0] == pytest.approx(26 / np.hypot(36, 24) * np.hypot(60, 80))
+    assert any("intrinsics from EXIF" in note for note in tab.state.input_notes)
+
+
 def test_a_broken_upload_is_a_notification_and_the_next_one_works(tab):
     handler = tab._guarded(tab.on_photo)
     good = _png()

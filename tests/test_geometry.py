@@ -206,3 +206,15 @@ def test_icp_finishes_what_the_camera_centres_start():
     rigid = geometry.align_reconstruction(points, gt, centres, gt_centres, icp_threshold=0.03)
     assert rigid.scale == pytest.approx(coarse.scale, rel=1e-9)  # the default keeps the cameras' scale
     assert reconstruction_metrics(rigid.apply(points), gt)["cd"] < 0.5 * cd_coarse
+
+
+def test_a_35mm_equivalent_focal_length_gives_the_full_frames_diagonal_view():
+    """18 mm on a 3:2 photo is 90 degrees across, as on 36x24 mm film, at any size or orientation."""
+    from ghost.geometry import intrinsics_from_35mm
+
+    for width, height in ((3000, 2000), (300, 200), (200, 300)):
+        K = intrinsics_from_35mm(width, height, 18.0)
+        assert K[0, 0] == K[1, 1]
+        long_side = max(width, height)
+        assert 2 * np.degrees(np.arctan(long_side / 2 / K[0, 0])) == pytest.approx(90.0)
+        assert (K[0, 2], K[1, 2]) == ((width - 1) / 2, (height - 1) / 2)
