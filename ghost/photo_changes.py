@@ -14,6 +14,8 @@ import cv2
 import numpy as np
 from PIL import Image
 
+from ghost import geometry
+
 
 def _jpeg(image: np.ndarray, quality: int) -> np.ndarray:
     buffer = io.BytesIO()
@@ -64,7 +66,5 @@ def apply(name: str, rgb: np.ndarray, K: np.ndarray | None = None) -> tuple[np.n
         raise ValueError(f"unknown change {name!r}; the changes: {', '.join(CHANGES)}")
     changed = np.clip(CHANGES[name](image), 0, 1).astype(np.float32)
     if K is not None and changed.shape[:2] != image.shape[:2]:
-        K = np.array(K, dtype=np.float64)
-        K[0] *= changed.shape[1] / image.shape[1]
-        K[1] *= changed.shape[0] / image.shape[0]
+        K = geometry.scale_intrinsics(K, changed.shape[1] / image.shape[1], changed.shape[0] / image.shape[0])
     return changed, K

@@ -25,7 +25,8 @@ def test_a_uint8_photo_is_brought_to_unit_floats_and_k_follows_a_resize():
     assert same.dtype == np.float32 and same.max() == 1.0 and same_K is K
     small, small_K = photo_changes.apply("half-size", photo, K)
     assert small.shape == (24, 32, 3)
-    np.testing.assert_allclose(small_K[:2], K[:2] / 2)
+    np.testing.assert_allclose(small_K[[0, 1], [0, 1]], [25.0, 25.0])
+    np.testing.assert_allclose(small_K[:2, 2], [15.5, 11.5])  # the centre stays the centre
     assert photo_changes.apply("exposure-x0.6", photo, K)[1] is K
     with pytest.raises(ValueError, match="unknown change 'sepia'"):
         photo_changes.apply("sepia", photo)
