@@ -280,16 +280,13 @@ def _exif_camera(image) -> tuple[int, float | None]:
     """(orientation 1-8, focal length in 35 mm equivalent or None) from the EXIF block a phone wrote in
     a lazily opened Pillow image; a missing or broken block gives (1, None): the photo as stored, and
     no focal length."""
+    from ghost.data.io import exif_focal_35mm
+
     try:
-        exif = image.getexif()
-        orientation = int(exif.get(0x0112, 1))
+        orientation = int(image.getexif().get(0x0112, 1))
     except Exception:
         return 1, None
-    try:
-        focal = float(exif.get_ifd(0x8769).get(0xA405, 0))  # FocalLengthIn35mmFilm, in the Exif sub-IFD
-    except Exception:
-        focal = 0.0
-    return orientation, focal if math.isfinite(focal) and focal > 0 else None
+    return orientation, exif_focal_35mm(image)
 
 
 def _orient(array: np.ndarray, orientation: int) -> np.ndarray:

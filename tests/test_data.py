@@ -196,6 +196,26 @@ def test_image_formats_are_normalised(tmp_path):
     assert open_dataset(tmp_path / "b.png").names == ["b"]
 
 
+def test_a_folder_photo_with_an_exif_focal_length_gets_its_camera(tmp_path):
+    """phone.jpg says 26 mm in 35 mm equivalent: its frame has the K that implies; a PNG without EXIF
+    and a JPEG with a broken EXIF block have none, and still read."""
+    from PIL import Image
+
+    pixels = Image.fromarray(np.full((30, 40, 3), 128, np.uint8))
+    exif = Image.Exif()
+    exif.get_ifd(0x8769)[0xA405] = 26
+    pixels.save(tmp_path / "phone.jpg", exif=exif)
+    pixels.save(tmp_path / "plain.png")
+    pixels.save(tmp_path / "broken.jpg", exif=b"Exif\x00\x00MM\x00*garbage")
+    folder = open_dataset(tmp_path)
+    frames = {name: folder[i] for i, name in enumerate(folder.names)}
+    K = frames["phone"].K
+    assert K[0, 0] == K[1, 1] == pytest.approx(26 / np.hypot(36, 24) * 50)  # the diagonal is 50 px
+    assert (K[0, 2], K[1, 2]) == (19.5, 14.5)
+    assert frames["plain"].K is None and frames["broken"].K is None
+    assert frames["broken"].rgb.shape == (30, 40, 3)
+
+
 def test_exr_and_depth_formats(real_frame, cleargrasp_real_dir, tmp_path):
     exr = read_exr(cleargrasp_real_dir / "000000080-opaque-depth-img.exr")
     assert exr.shape == (720, 1280, 3) and exr.dtype == np.float32

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -68,6 +69,36 @@ def read_image(path: str | Path) -> np.ndarray:
     elif image.shape[2] == 2:  # grey + alpha
         image = np.repeat(image[..., :1], 3, axis=2)
     return np.ascontiguousarray(image[..., :3], dtype=np.float32)
+
+
+EXIF_IFD, FOCAL_LENGTH_IN_35MM_FILM = 0x8769, 0xA405
+
+
+def exif_focal_35mm(image) -> float | None:
+    """The focal length in 35 mm equivalent (mm) that a camera wrote in an opened Pillow image's EXIF
+    (FocalLengthIn35mmFilm, in the Exif sub-IFD, as phones write it), or None when there is none or
+    the block is broken. A file with only FocalLength gives None: turning that into pixels needs the
+    sensor's size, which EXIF gives (FocalPlaneXResolution) in the sensor's own pixels, not the file's."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # Pillow warns of the broken block that None reports
+            focal = float(image.getexif().get_ifd(EXIF_IFD).get(FOCAL_LENGTH_IN_35MM_FILM, 0))
+    except Exception:  # a broken EXIF block: no focal length, the photo still reads
+        return None
+    return focal if math.isfinite(focal) and focal > 0 else None
+
+
+def read_exif_focal_35mm(path: str | Path) -> float | None:
+    """``exif_focal_35mm`` of an image file (JPEG, WEBP, TIFF...); None for a file Pillow cannot open."""
+    from PIL import Image
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # a broken EXIF block is reported by returning None
+            with Image.open(path) as image:
+                return exif_focal_35mm(image)
+    except (OSError, SyntaxError, ValueError):
+        return None
 
 
 def read_exr(path: str | Path) -> np.ndarray:
