@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import copy
 import json
 import shutil
 
+import numpy as np
 import pytest
 import torch
 from conftest import REQUIRE_SHARED_DATA, SHARED_DATA
@@ -452,6 +454,45 @@ def test_a_pipeline_assembles_on_the_imagenet_backbone_and_refuses_mixed_backbon
 
     with pytest.raises(ValueError, match="dafnet .* another backbone"):
         assemble({**runs, "dafnet": DEFAULT_WEIGHTS_DIR}, tmp_path / "mixed")
+
+
+def test_mono_runs_average_into_a_weights_directory_the_adapter_loads(tmp_path, capsys):
+    """`ghost train average --stage mono W RUN`: the mean of the shipped mono-lite and a run folder
+    (its mono-lite/), weight by weight, in the layout `--depth mono-lite:DIR` reads."""
+    from ghost.cli import main
+    from ghost.downstream import get_depth_model
+    from ghost.downstream.mono import DEFAULT_WEIGHTS_DIR, load_mono, save_mono
+
+    shipped, info = load_mono(DEFAULT_WEIGHTS_DIR)
+    nudged = copy.deepcopy(shipped)
+    with torch.no_grad():
+        for parameter in nudged.parameters():
+            parameter.add_(0.01)
+    save_mono(tmp_path / "run" / "mono-lite", nudged, {"steps": 5}, dtype=None)
+    out = tmp_path / "soup"
+    assert (
+        main(
+            ["train", "average", "--stage", "mono", str(DEFAULT_WEIGHTS_DIR), str(tmp_path / "run"), "--out", str(out)]
+        )
+        == 0
+    )
+    mean, mean_info = load_mono(out / "mono-lite")
+    for key, value in mean.state_dict().items():
+        if value.is_floating_point():
+            expected = (shipped.state_dict()[key] + nudged.state_dict()[key]) / 2
+            torch.testing.assert_close(value, expected, atol=2e-3, rtol=1e-3)  # stored as float16
+    assert mean_info["provenance"]["averaged"] == [str(DEFAULT_WEIGHTS_DIR), str(tmp_path / "run")]
+    assert get_depth_model(f"mono-lite:{out / 'mono-lite'}").predict(np.zeros((48, 64, 3), np.float32)).depth.shape == (
+        48,
+        64,
+    )
+    assert (
+        main(
+            ["train", "average", "--stage", "mono", str(DEFAULT_WEIGHTS_DIR), str(tmp_path / "none"), "--out", str(out)]
+        )
+        == 2
+    )
+    assert "no mono-lite weights" in capsys.readouterr().err
 
 
 def test_average_command_reports_a_setup_error_with_exit_code_2(tmp_path, capsys):

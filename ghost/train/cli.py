@@ -259,7 +259,7 @@ def _add_tool_commands(stages: argparse._SubParsersAction) -> None:
     )
     asm.set_defaults(handler=cmd_assemble)
     avg = stages.add_parser("average", help="a run folder whose network is the mean of several runs' weights")
-    avg.add_argument("--stage", choices=STAGES[:4], required=True)
+    avg.add_argument("--stage", choices=STAGES, required=True)
     avg.add_argument(
         "runs", type=Path, nargs="+", help="run folders (or weights directories) fine-tuned from one start"
     )
@@ -267,7 +267,7 @@ def _add_tool_commands(stages: argparse._SubParsersAction) -> None:
     avg.set_defaults(handler=cmd_average)
 
 
-def _setup_error(error: ValueError) -> int:
+def _setup_error(error: Exception) -> int:
     """The library's message for runs or options that cannot work together, as the command's error."""
     print(f"ghost train: {error}", file=sys.stderr)
     return 2
@@ -494,11 +494,16 @@ def cmd_assemble(args: argparse.Namespace) -> int:
 
 
 def cmd_average(args: argparse.Namespace) -> int:
-    from ghost.train.stages import average_runs
-
     try:
-        out = average_runs(args.runs, args.stage, args.out)
-    except ValueError as error:
+        if args.stage == "mono":
+            from ghost.train.mono_task import average_mono
+
+            out = average_mono(args.runs, args.out)
+        else:
+            from ghost.train.stages import average_runs
+
+            out = average_runs(args.runs, args.stage, args.out)
+    except (FileNotFoundError, ValueError) as error:  # a folder without the weights; runs that cannot mix
         return _setup_error(error)
     print(f"wrote {out}")
     return 0

@@ -8,6 +8,9 @@ of the log error, which sharpens depth edges such as an object's silhouette agai
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import torch
 
 from ghost.downstream.mono import MonoLite, MonoLiteConfig, focal_scale
@@ -147,3 +150,39 @@ class MonoTask:
                 "loss": "L1 + SI + gradient matching on log canonical depth",
             },
         )
+
+
+def average_mono(runs: list[Path], out: Path) -> Path:
+    """A run folder whose mono-lite (``out/mono-lite``) is the mean of the runs' weights (a "model soup").
+
+    Each run is a ``ghost train mono`` folder (its ``mono-lite/``) or a weights directory such as
+    assets/weights/mono-lite. Meant for runs fine-tuned from one start, which stay close enough in
+    weight space for their mean to be a network too; BatchNorm statistics are averaged like the
+    weights. Their configs must agree; the mean keeps the first run's provenance, with the runs it
+    averages.
+    """
+    from ghost.downstream.mono import load_mono, save_mono
+
+    if len(runs) < 2:
+        raise ValueError("ghost train average needs two runs or more")
+    folders = [Path(run) / "mono-lite" if (Path(run) / "mono-lite").is_dir() else Path(run) for run in runs]
+    loaded = [load_mono(folder) for folder in folders]
+    if len({json.dumps(info["config"], sort_keys=True) for _, info in loaded}) > 1:
+        raise ValueError(f"ghost train average: the mono-lite networks of {', '.join(map(str, runs))} differ in config")
+    states = [model.state_dict() for model, _ in loaded]
+    mean = {
+        key: (sum(state[key].double() for state in states) / len(states)).to(value.dtype)
+        if value.is_floating_point()
+        else value
+        for key, value in states[0].items()
+    }
+    model, first = loaded[0]
+    model.load_state_dict(mean)
+    provenance = {
+        **first.get("provenance", {}),
+        "averaged": [str(run) for run in runs],
+        "steps": sum(info.get("provenance", {}).get("steps", 0) for _, info in loaded),
+        "wall_time_s": round(sum(info.get("provenance", {}).get("wall_time_s", 0.0) for _, info in loaded), 1),
+    }
+    save_mono(Path(out) / "mono-lite", model, provenance)
+    return Path(out)
