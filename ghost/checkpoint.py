@@ -74,6 +74,17 @@ def save_module(module: nn.Module, path: Path, *, dtype: torch.dtype | None = No
     return _sha256(path)
 
 
+def mean_state_dict(states: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+    """The weight-by-weight mean of state dicts of one architecture (a "model soup"), computed in
+    float64; integer entries (BatchNorm's batch counters) are the first's."""
+    return {
+        key: (sum(state[key].double() for state in states) / len(states)).to(value.dtype)
+        if value.is_floating_point()
+        else value
+        for key, value in states[0].items()
+    }
+
+
 def load_module(
     module: nn.Module, path: Path, expected_sha256: str | None = None, *, keep_init: tuple[str, ...] = ()
 ) -> nn.Module:

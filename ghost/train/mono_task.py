@@ -161,6 +161,7 @@ def average_mono(runs: list[Path], out: Path) -> Path:
     weights. Their configs must agree; the mean keeps the first run's provenance, with the runs it
     averages.
     """
+    from ghost.checkpoint import mean_state_dict
     from ghost.downstream.mono import load_mono, save_mono
 
     if len(runs) < 2:
@@ -170,12 +171,7 @@ def average_mono(runs: list[Path], out: Path) -> Path:
     if len({json.dumps(info["config"], sort_keys=True) for _, info in loaded}) > 1:
         raise ValueError(f"ghost train average: the mono-lite networks of {', '.join(map(str, runs))} differ in config")
     states = [model.state_dict() for model, _ in loaded]
-    mean = {
-        key: (sum(state[key].double() for state in states) / len(states)).to(value.dtype)
-        if value.is_floating_point()
-        else value
-        for key, value in states[0].items()
-    }
+    mean = mean_state_dict(states)
     model, first = loaded[0]
     model.load_state_dict(mean)
     provenance = {

@@ -35,6 +35,7 @@ from ghost.checkpoint import (
     load_backbone,
     load_module,
     load_network,
+    mean_state_dict,
     read_manifest,
     save_module,
     save_stages,
@@ -603,12 +604,7 @@ def average_runs(runs: list[Path], stage: str, out: Path) -> Path:
         ):
             raise ValueError("ghost train average: the TransDINO runs were trained on different frozen backbones")
     states = [module.state_dict() for module, _ in loaded]
-    mean = {
-        key: (sum(state[key].double() for state in states) / len(states)).to(value.dtype)
-        if value.is_floating_point()
-        else value
-        for key, value in states[0].items()
-    }
+    mean = mean_state_dict(states)
     network = loaded[0][0]
     network.load_state_dict(mean)
     out.mkdir(parents=True, exist_ok=True)
