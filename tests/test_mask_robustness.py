@@ -1,5 +1,6 @@
-"""scripts/mask_robustness.py with the embedded weights on the bundled frames: every change is a
-real change of the photo, and the table's "as-is" row is the pipeline's own mask."""
+"""The robustness scripts on the bundled frames with the embedded models: mask_robustness.py scores
+every change of ghost.photo_changes from the pipeline's own mask, depth_scale.py --changes gives the
+scale under each."""
 
 from __future__ import annotations
 
