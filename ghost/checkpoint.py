@@ -85,6 +85,17 @@ def mean_state_dict(states: list[dict[str, torch.Tensor]]) -> dict[str, torch.Te
     }
 
 
+def mean_provenance(provenances: list[dict[str, Any]], runs: list[Path]) -> dict[str, Any]:
+    """The provenance of a model soup of ``runs``: the first run's, with the runs it averages and the
+    steps and training time of all of them."""
+    return {
+        **provenances[0],
+        "averaged": [str(run) for run in runs],
+        "steps": sum(p.get("steps", 0) for p in provenances),
+        "wall_time_s": round(sum(p.get("wall_time_s", 0.0) for p in provenances), 1),
+    }
+
+
 def load_module(
     module: nn.Module, path: Path, expected_sha256: str | None = None, *, keep_init: tuple[str, ...] = ()
 ) -> nn.Module:

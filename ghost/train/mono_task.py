@@ -161,7 +161,7 @@ def average_mono(runs: list[Path], out: Path) -> Path:
     weights. Their configs must agree; the mean keeps the first run's provenance, with the runs it
     averages.
     """
-    from ghost.checkpoint import mean_state_dict
+    from ghost.checkpoint import mean_provenance, mean_state_dict
     from ghost.downstream.mono import load_mono, save_mono
 
     if len(runs) < 2:
@@ -170,15 +170,9 @@ def average_mono(runs: list[Path], out: Path) -> Path:
     loaded = [load_mono(folder) for folder in folders]
     if len({json.dumps(info["config"], sort_keys=True) for _, info in loaded}) > 1:
         raise ValueError(f"ghost train average: the mono-lite networks of {', '.join(map(str, runs))} differ in config")
-    states = [model.state_dict() for model, _ in loaded]
-    mean = mean_state_dict(states)
-    model, first = loaded[0]
+    mean = mean_state_dict([model.state_dict() for model, _ in loaded])
+    model = loaded[0][0]
     model.load_state_dict(mean)
-    provenance = {
-        **first.get("provenance", {}),
-        "averaged": [str(run) for run in runs],
-        "steps": sum(info.get("provenance", {}).get("steps", 0) for _, info in loaded),
-        "wall_time_s": round(sum(info.get("provenance", {}).get("wall_time_s", 0.0) for _, info in loaded), 1),
-    }
+    provenance = mean_provenance([info.get("provenance", {}) for _, info in loaded], runs)
     save_mono(Path(out) / "mono-lite", model, provenance)
     return Path(out)

@@ -35,6 +35,7 @@ from ghost.checkpoint import (
     load_backbone,
     load_module,
     load_network,
+    mean_provenance,
     mean_state_dict,
     read_manifest,
     save_module,
@@ -608,12 +609,7 @@ def average_runs(runs: list[Path], stage: str, out: Path) -> Path:
     network = loaded[0][0]
     network.load_state_dict(mean)
     out.mkdir(parents=True, exist_ok=True)
-    provenance = {
-        **loaded[0][1]["provenance"],
-        "averaged": [str(run) for run in runs],
-        "steps": sum(info["provenance"].get("steps", 0) for _, info in loaded),
-        "wall_time_s": round(sum(info["provenance"].get("wall_time_s", 0.0) for _, info in loaded), 1),
-    }
+    provenance = mean_provenance([info["provenance"] for _, info in loaded], runs)
     save_run_stage(out, stage, network, provenance, network.config)
     if stage == "transdino":
         save_run_stage(out, "backbone", backbone, backbone_info["provenance"], backbone.spec())
