@@ -15,6 +15,7 @@ import numpy as np
 from PIL import Image
 
 from ghost import geometry
+from ghost.data.io import to_unit_float
 
 
 def _jpeg(image: np.ndarray, quality: int) -> np.ndarray:
@@ -57,9 +58,9 @@ AS_IS = "as-is"
 
 
 def apply(name: str, rgb: np.ndarray, K: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
-    """``rgb`` ((H, W, 3), uint8 or float in [0, 1]) after the change ``name``, as float32 in [0, 1],
+    """``rgb`` ((H, W, 3), 8- or 16-bit, or float in [0, 1]) after the change ``name``, as float32 in [0, 1],
     and ``K`` scaled with the image when the change resizes it ("as-is" changes nothing)."""
-    image = np.ascontiguousarray(rgb, dtype=np.float32) / (255 if rgb.dtype == np.uint8 else 1)
+    image = np.ascontiguousarray(to_unit_float(rgb, "the photo"))
     if name == AS_IS:
         return image, K
     if name not in CHANGES:
