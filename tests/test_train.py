@@ -170,6 +170,47 @@ def test_mono_fine_tuning_takes_the_architecture_of_the_weights_it_starts_from(f
         assert torch.equal(task.model.state_dict()[name], tensor), name
 
 
+def test_mono_normal_term_sees_a_bowl_but_not_the_depth_scale():
+    from ghost import geometry
+    from ghost.train.mono_task import depth_normals, normal_loss
+
+    h, w = 24, 32
+    K = torch.tensor([[30.0, 0, 16], [0, 30.0, 12], [0, 0, 1]])
+    v, u = torch.meshgrid(torch.arange(h).float(), torch.arange(w).float(), indexing="ij")
+    x, y = (u - 16) / 30, (v - 12) / 30
+    table = (1 / (0.3 * x - 0.5 * y + 2.0))[None, None]  # a tilted plane, 0.4-0.6 m away
+    # The same normals as the eval's (numpy, one-pixel baseline), up to their orientation.
+    normals, valid = depth_normals(table, K[None])
+    expected = geometry.normals_from_depth(table[0, 0].numpy(), K.numpy())
+    inner = valid[0, 0].bool()
+    cos = (normals[0].permute(1, 2, 0)[inner] * torch.from_numpy(expected)[inner]).sum(-1).abs()
+    torch.testing.assert_close(cos, torch.ones_like(cos))
+
+    assert float(normal_loss(torch.log(3 * table), table, K[None])) < 1e-6  # any scale: no cost
+    bowl = table * (1 + 0.3 * (x**2 + y**2))
+    assert float(normal_loss(torch.log(bowl), table, K[None])) > 1e-3
+    # Across an occlusion edge the true depth has no normal: a step costs nothing there.
+    step = table.clone()
+    step[..., :, 16:] *= 1.5
+    assert float(normal_loss(torch.log(step), step, K[None])) < 1e-6
+    assert not depth_normals(step, K[None])[1][0, 0, 5, 15:17].any()
+
+
+def test_mono_normal_weight_reaches_the_loss_and_the_weights_provenance(frames, tmp_path):
+    from ghost.cli import build_parser
+    from ghost.train.cli import _make_task, _provenance
+
+    command = "train mono --data unused --out unused --resolution 32x32 --normal-weight 2".split()
+    args = build_parser().parse_args(command)
+    task = _make_task(args, frames, frames)
+    assert task.normal_weight == 2.0
+    loss, terms = task.loss(torch.arange(2), torch.Generator().manual_seed(0))
+    assert torch.isfinite(loss) and terms["normal"] > 0
+    assert _provenance(args, {"step": 1, "wall_time_s": 1.0}, tmp_path)["normal_weight"] == 2.0
+    off = _make_task(build_parser().parse_args(command[:-2]), frames, frames)
+    assert "normal" not in off.loss(torch.arange(2), torch.Generator().manual_seed(0))[1]
+
+
 def _train_args(stage, size, *options, backbone=None):
     """`ghost train STAGE --backbone B --init W OPTIONS` as the command's own parser reads it, so that
     every other option has its default; W is the shipped weights directory, and B too unless given."""

@@ -96,6 +96,13 @@ def _add_start_arguments(p: argparse.ArgumentParser, stage: str) -> None:
             default=1.0,
             help="loss weight of the painted objects' pixels relative to the rest",
         )
+        p.add_argument(
+            "--normal-weight",
+            type=float,
+            default=0.0,
+            help="weight of the normal term: 1 - cos between the normals of the predicted and the true "
+            "depth (default 0: off)",
+        )
     if stage != "mono":
         p.add_argument(
             "--backbone",
@@ -394,6 +401,7 @@ def _provenance(args: argparse.Namespace, summary: dict, val_path: Path) -> dict
         "camera_exposure",
         "opaque_weight",
         "object_weight",
+        "normal_weight",
         "min_crop",
         "max_aspect",
         "letterbox",
@@ -449,6 +457,7 @@ def _make_task(args, train_cache, val_cache):
             max_aspect=args.max_aspect,
             letterbox=args.letterbox,
             camera=camera_model(args),
+            normal_weight=args.normal_weight,
         )
         if initial is not None:
             task.model.load_state_dict(initial.state_dict())

@@ -4,6 +4,13 @@ Loss on the log of the canonical-camera depth (see ``ghost.downstream.mono``), o
 an L1 term that pins the absolute scale, a scale-invariant term (the standard deviation of the log
 error, Eigen et al.'s SILog with lambda = 1) for the shape, and MiDaS's multi-scale gradient matching
 of the log error, which sharpens depth edges such as an object's silhouette against the table.
+
+An optional normal term (``normal_weight``, off by default) compares the surface normals of the
+predicted and the true depth, each back-projected with the frame's K: 1 - cos of their angle. The
+terms above see the log error pixel by pixel or between neighbours a few pixels apart, so a smooth
+curvature across the frame (a table that bulges or dishes) costs them little; normals see it at
+every pixel, and they do not depend on the depth's scale. The eval's normal error is the same
+quantity, measured on the output.
 """
 
 from __future__ import annotations
@@ -30,10 +37,61 @@ def gradient_matching(error: torch.Tensor, valid: torch.Tensor, scales: int = 4)
     return total / scales
 
 
+# Neighbours whose true depths differ by more than this fraction lie across an occlusion edge: no
+# surface joins them, so the true depth gives no normal there. A table seen at 25 degrees changes by
+# about 1 % per pixel at the training size.
+EDGE_JUMP = 0.05
+
+
+def depth_normals(depth: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Unit normals (B, 3, H, W) of depth (B, 1, H, W) back-projected with K (B, 3, 3), from central
+    differences one pixel apart, and where they are defined (B, 1, H, W): the five depths positive
+    and within ``EDGE_JUMP`` of each other. Zero on the border. Any global scale of the depth leaves
+    them unchanged."""
+    b, _, h, w = depth.shape
+    v, u = torch.meshgrid(
+        torch.arange(h, dtype=depth.dtype, device=depth.device),
+        torch.arange(w, dtype=depth.dtype, device=depth.device),
+        indexing="ij",
+    )
+    fx, fy = K[:, 0, 0].view(b, 1, 1, 1), K[:, 1, 1].view(b, 1, 1, 1)
+    cx, cy = K[:, 0, 2].view(b, 1, 1, 1), K[:, 1, 2].view(b, 1, 1, 1)
+    points = torch.cat([(u - cx) / fx * depth, (v - cy) / fy * depth, depth], dim=1)
+    du = points[..., 1:-1, 2:] - points[..., 1:-1, :-2]
+    dv = points[..., 2:, 1:-1] - points[..., :-2, 1:-1]
+    normals = torch.nn.functional.normalize(torch.linalg.cross(dv, du, dim=1), dim=1, eps=1e-12)
+    centre = depth[..., 1:-1, 1:-1]
+    neighbours = (depth[..., 1:-1, 2:], depth[..., 1:-1, :-2], depth[..., 2:, 1:-1], depth[..., :-2, 1:-1])
+    ok = centre > 1e-3
+    for n in neighbours:
+        ok = ok & (n > 1e-3) & ((n - centre).abs() <= EDGE_JUMP * centre)
+    pad = (1, 1, 1, 1)
+    return torch.nn.functional.pad(normals, pad), torch.nn.functional.pad(ok.float(), pad)
+
+
+def normal_loss(
+    log_pred: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, weight: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Mean of 1 - cos between the normals of exp(log_pred) and of the true ``depth`` (metric, 0 =
+    invalid), both back-projected with K, over the pixels where the true normal is defined."""
+    predicted, _ = depth_normals(log_pred.float().exp(), K)
+    true, valid = depth_normals(depth, K)
+    if weight is not None:
+        valid = valid * weight
+    return ((1 - (predicted * true).sum(1, keepdim=True)) * valid).sum() / valid.sum().clamp(min=1)
+
+
 def mono_loss(
-    log_pred: torch.Tensor, depth: torch.Tensor, scale: torch.Tensor, weight: torch.Tensor | None = None
+    log_pred: torch.Tensor,
+    depth: torch.Tensor,
+    scale: torch.Tensor,
+    weight: torch.Tensor | None = None,
+    *,
+    K: torch.Tensor | None = None,
+    normal_weight: float = 0.0,
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    """``depth`` metric (0 = invalid); ``scale`` (B,) metric / canonical; ``weight`` optional per-pixel weights."""
+    """``depth`` metric (0 = invalid); ``scale`` (B,) metric / canonical; ``weight`` optional per-pixel
+    weights; ``K`` (B, 3, 3) the frames' intrinsics, needed for ``normal_weight`` > 0."""
     valid = (depth > 1e-3).float()
     if weight is not None:
         valid = valid * weight
@@ -44,7 +102,15 @@ def mono_loss(
     mean = error.sum() / n
     si = torch.sqrt(((error - mean) ** 2 * valid).sum() / n + 1e-8)
     grad = gradient_matching(error, valid)
-    return l1 + si + grad, {"l1": float(l1.detach()), "si": float(si.detach()), "grad": float(grad.detach())}
+    terms = {"l1": float(l1.detach()), "si": float(si.detach()), "grad": float(grad.detach())}
+    total = l1 + si + grad
+    if normal_weight > 0:
+        if K is None:
+            raise ValueError("the normal term needs the frames' K")
+        normal = normal_loss(log_pred, depth, K, weight)
+        terms["normal"] = float(normal.detach())
+        total = total + normal_weight * normal
+    return total, terms
 
 
 class MonoTask:
@@ -61,11 +127,13 @@ class MonoTask:
         max_aspect: float | None = None,
         letterbox: bool = False,
         camera: CameraModel | None = None,
+        normal_weight: float = 0.0,
     ) -> None:
         self.config = config or MonoLiteConfig(input_width=size[1])
         self.max_aspect = max_aspect
         self.letterbox = letterbox
         self.camera = camera
+        self.normal_weight = normal_weight
         self.model = MonoLite(self.config)
         self.trainable = {"mono": self.model}
         self.size = size
@@ -113,7 +181,7 @@ class MonoTask:
         b = b.to(self.device)
         scale = focal_scale(b.K, self.size[1], self.config.canonical_fx)
         weight = 1 + (self.object_weight - 1) * b.mask if self.object_weight != 1 else None
-        return mono_loss(self.model(b.opaque_rgb), b.depth, scale, weight)
+        return mono_loss(self.model(b.opaque_rgb), b.depth, scale, weight, K=b.K, normal_weight=self.normal_weight)
 
     def predict(self, rgb: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
         """Metric depth on the CPU of CPU frames, run on the task's device."""
@@ -147,7 +215,9 @@ class MonoTask:
                 **provenance,
                 "parameters": params,
                 "object_weight": self.object_weight,
-                "loss": "L1 + SI + gradient matching on log canonical depth",
+                "normal_weight": self.normal_weight,
+                "loss": "L1 + SI + gradient matching on log canonical depth"
+                + (f" + {self.normal_weight} x normal (1 - cos)" if self.normal_weight else ""),
             },
         )
 
