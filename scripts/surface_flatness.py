@@ -1,4 +1,4 @@
-"""How flat a depth model keeps a flat surface: the table under the glass, in metres off its plane.
+"""How flat a depth model keeps a flat surface: the table under the glass, in millimetres off its plane.
 
     python scripts/surface_flatness.py [--depth mono-lite] [--weights DIR] [--limit N] DATA [DATA ...]
 
