@@ -34,12 +34,13 @@ def plane_rms(points: np.ndarray) -> float:
     return float(np.sqrt(np.mean((centred @ normal) ** 2)))
 
 
-def table_pixels(depth: np.ndarray, K: np.ndarray, glass: np.ndarray, inlier: float) -> np.ndarray:
-    """(H, W) bool: the pixels outside ``glass`` whose true points lie on the depth's largest plane."""
+def table_pixels(points: np.ndarray, depth: np.ndarray, glass: np.ndarray, inlier: float) -> np.ndarray:
+    """(H, W) bool: the pixels outside ``glass`` whose true points ((H, W, 3), back-projected from
+    ``depth``) lie on their largest plane."""
     import open3d as o3d
 
     outside = (depth > 0) & ~glass
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(geometry.backproject(depth, K)[outside]))
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[outside]))
     o3d.utility.random.seed(0)  # RANSAC draws its samples: the same table on every run
     _, inliers = cloud.segment_plane(distance_threshold=inlier, ransac_n=3, num_iterations=1000)
     table = np.zeros(depth.size, dtype=bool)
@@ -55,10 +56,11 @@ def flatness(data: Path, model, pipeline: GhostPipeline, *, inlier: float, limit
         sample = dataset[index]
         if sample.depth is None or sample.mask is None or sample.K is None:
             continue
-        table = table_pixels(sample.depth, sample.K, sample.mask, inlier)
+        true_points = geometry.backproject(sample.depth, sample.K)
+        table = table_pixels(true_points, sample.depth, sample.mask, inlier)
         if table.sum() < MIN_TABLE_PIXELS:
             continue
-        row = [plane_rms(geometry.backproject(sample.depth, sample.K)[table])]
+        row = [plane_rms(true_points[table])]
         for image in (sample.rgb, pipeline(sample.rgb).composite):
             depth = model.predict(image, K=sample.K).depth
             row.append(plane_rms(geometry.backproject(depth, sample.K)[table & (depth > 0)]))
