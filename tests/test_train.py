@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 import shutil
 
 import numpy as np
@@ -209,6 +210,35 @@ def test_mono_normal_weight_reaches_the_loss_and_the_weights_provenance(frames, 
     assert _provenance(args, {"step": 1, "wall_time_s": 1.0}, tmp_path)["normal_weight"] == 2.0
     off = _make_task(build_parser().parse_args(command[:-2]), frames, frames)
     assert "normal" not in off.loss(torch.arange(2), torch.Generator().manual_seed(0))[1]
+
+
+def test_mono_scale_term_is_each_frames_log_scale_error_and_blind_to_shape():
+    from ghost.train.mono_task import mono_loss
+
+    depth = torch.full((2, 1, 8, 8), 0.5)
+    ones = torch.ones(2)
+    # Frame 0 predicted 2x too far, frame 1 exactly: the term is the mean of |log 2| and 0.
+    log_pred = torch.log(depth).clone()
+    log_pred[0] += math.log(2)
+    _, terms = mono_loss(log_pred, depth, ones, scale_weight=1)
+    assert terms["scale"] == pytest.approx(math.log(2) / 2, rel=1e-5)
+    # A shape error whose log mean is zero in every frame costs the term nothing.
+    wave = torch.log(depth) + 0.2 * torch.sign(torch.arange(8.0) - 3.5).view(1, 1, 1, 8)
+    total, terms = mono_loss(wave, depth, ones, scale_weight=1)
+    assert terms["scale"] < 1e-6
+    assert float(total) == pytest.approx(float(mono_loss(wave, depth, ones)[0]), abs=1e-6)
+
+
+def test_mono_scale_weight_reaches_the_loss_and_the_weights_provenance(frames, tmp_path):
+    from ghost.cli import build_parser
+    from ghost.train.cli import _make_task, _provenance
+
+    command = "train mono --data unused --out unused --resolution 32x32 --scale-weight 3".split()
+    args = build_parser().parse_args(command)
+    task = _make_task(args, frames, frames)
+    assert task.scale_weight == 3.0
+    assert "scale" in task.loss(torch.arange(2), torch.Generator().manual_seed(0))[1]
+    assert _provenance(args, {"step": 1, "wall_time_s": 1.0}, tmp_path)["scale_weight"] == 3.0
 
 
 def _train_args(stage, size, *options, backbone=None):

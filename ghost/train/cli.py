@@ -103,6 +103,12 @@ def _add_start_arguments(p: argparse.ArgumentParser, stage: str) -> None:
             help="weight of the normal term: 1 - cos between the normals of the predicted and the true "
             "depth (default 0: off)",
         )
+        p.add_argument(
+            "--scale-weight",
+            type=float,
+            default=0.0,
+            help="weight of the scale term: each frame's mean log depth error, in absolute value (default 0: off)",
+        )
     if stage != "mono":
         p.add_argument(
             "--backbone",
@@ -402,6 +408,7 @@ def _provenance(args: argparse.Namespace, summary: dict, val_path: Path) -> dict
         "opaque_weight",
         "object_weight",
         "normal_weight",
+        "scale_weight",
         "min_crop",
         "max_aspect",
         "letterbox",
@@ -458,6 +465,7 @@ def _make_task(args, train_cache, val_cache):
             letterbox=args.letterbox,
             camera=camera_model(args),
             normal_weight=args.normal_weight,
+            scale_weight=args.scale_weight,
         )
         if initial is not None:
             task.model.load_state_dict(initial.state_dict())

@@ -11,6 +11,11 @@ terms above see the log error pixel by pixel or between neighbours a few pixels 
 curvature across the frame (a table that bulges or dishes) costs them little; normals see it at
 every pixel, and they do not depend on the depth's scale. The eval's normal error is the same
 quantity, measured on the output.
+
+An optional scale term (``scale_weight``, off by default) is each frame's mean log error, in absolute
+value, averaged over the batch: the frame's own log scale error. The L1 term pins the scale too, but
+pixel by pixel, so its pull on the one global direction is small beside a shape term's; the scale
+term gives that direction a gradient of its own, so that a shape term cannot trade it away.
 """
 
 from __future__ import annotations
@@ -89,6 +94,7 @@ def mono_loss(
     *,
     K: torch.Tensor | None = None,
     normal_weight: float = 0.0,
+    scale_weight: float = 0.0,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """``depth`` metric (0 = invalid); ``scale`` (B,) metric / canonical; ``weight`` optional per-pixel
     weights; ``K`` (B, 3, 3) the frames' intrinsics, needed for ``normal_weight`` > 0."""
@@ -110,6 +116,11 @@ def mono_loss(
         normal = normal_loss(log_pred, depth, K, weight)
         terms["normal"] = float(normal.detach())
         total = total + normal_weight * normal
+    if scale_weight > 0:
+        per_frame = error.sum(dim=(1, 2, 3)) / valid.sum(dim=(1, 2, 3)).clamp(min=1)
+        scale_error = per_frame.abs().mean()
+        terms["scale"] = float(scale_error.detach())
+        total = total + scale_weight * scale_error
     return total, terms
 
 
@@ -128,12 +139,14 @@ class MonoTask:
         letterbox: bool = False,
         camera: CameraModel | None = None,
         normal_weight: float = 0.0,
+        scale_weight: float = 0.0,
     ) -> None:
         self.config = config or MonoLiteConfig(input_width=size[1])
         self.max_aspect = max_aspect
         self.letterbox = letterbox
         self.camera = camera
         self.normal_weight = normal_weight
+        self.scale_weight = scale_weight
         self.model = MonoLite(self.config)
         self.trainable = {"mono": self.model}
         self.size = size
@@ -181,7 +194,15 @@ class MonoTask:
         b = b.to(self.device)
         scale = focal_scale(b.K, self.size[1], self.config.canonical_fx)
         weight = 1 + (self.object_weight - 1) * b.mask if self.object_weight != 1 else None
-        return mono_loss(self.model(b.opaque_rgb), b.depth, scale, weight, K=b.K, normal_weight=self.normal_weight)
+        return mono_loss(
+            self.model(b.opaque_rgb),
+            b.depth,
+            scale,
+            weight,
+            K=b.K,
+            normal_weight=self.normal_weight,
+            scale_weight=self.scale_weight,
+        )
 
     def predict(self, rgb: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
         """Metric depth on the CPU of CPU frames, run on the task's device."""
@@ -216,8 +237,10 @@ class MonoTask:
                 "parameters": params,
                 "object_weight": self.object_weight,
                 "normal_weight": self.normal_weight,
+                "scale_weight": self.scale_weight,
                 "loss": "L1 + SI + gradient matching on log canonical depth"
-                + (f" + {self.normal_weight} x normal (1 - cos)" if self.normal_weight else ""),
+                + (f" + {self.normal_weight} x normal (1 - cos)" if self.normal_weight else "")
+                + (f" + {self.scale_weight} x |frame mean log error|" if self.scale_weight else ""),
             },
         )
 
