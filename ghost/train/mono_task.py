@@ -14,8 +14,8 @@ quantity, measured on the output.
 
 An optional scale term (``scale_weight``, off by default) is each frame's mean log error, in absolute
 value, averaged over the batch: the frame's own log scale error. The L1 term pins the scale too, but
-pixel by pixel, so its pull on the one global direction is small beside a shape term's; the scale
-term gives that direction a gradient of its own, so that a shape term cannot trade it away.
+pixel by pixel, so its pull on the one global direction can be small beside a shape term's; the
+scale term gives that direction a gradient of its own.
 """
 
 from __future__ import annotations
