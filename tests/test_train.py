@@ -197,19 +197,21 @@ def test_mono_normal_term_sees_a_bowl_but_not_the_depth_scale():
     assert not depth_normals(step, K[None])[1][0, 0, 5, 15:17].any()
 
 
-def test_mono_normal_weight_reaches_the_loss_and_the_weights_provenance(frames, tmp_path):
+@pytest.mark.parametrize(("option", "term"), [("--normal-weight", "normal"), ("--scale-weight", "scale")])
+def test_mono_term_weights_reach_the_loss_and_the_weights_provenance(option, term, frames, tmp_path):
     from ghost.cli import build_parser
     from ghost.train.cli import _make_task, _provenance
 
-    command = "train mono --data unused --out unused --resolution 32x32 --normal-weight 2".split()
+    command = f"train mono --data unused --out unused --resolution 32x32 {option} 2".split()
     args = build_parser().parse_args(command)
     task = _make_task(args, frames, frames)
-    assert task.normal_weight == 2.0
+    weight = f"{term}_weight"
+    assert getattr(task, weight) == 2.0
     loss, terms = task.loss(torch.arange(2), torch.Generator().manual_seed(0))
-    assert torch.isfinite(loss) and terms["normal"] > 0
-    assert _provenance(args, {"step": 1, "wall_time_s": 1.0}, tmp_path)["normal_weight"] == 2.0
+    assert torch.isfinite(loss) and terms[term] > 0
+    assert _provenance(args, {"step": 1, "wall_time_s": 1.0}, tmp_path)[weight] == 2.0
     off = _make_task(build_parser().parse_args(command[:-2]), frames, frames)
-    assert "normal" not in off.loss(torch.arange(2), torch.Generator().manual_seed(0))[1]
+    assert term not in off.loss(torch.arange(2), torch.Generator().manual_seed(0))[1]
 
 
 def test_mono_scale_term_is_each_frames_log_scale_error_and_blind_to_shape():
@@ -227,18 +229,6 @@ def test_mono_scale_term_is_each_frames_log_scale_error_and_blind_to_shape():
     total, terms = mono_loss(wave, depth, ones, scale_weight=1)
     assert terms["scale"] < 1e-6
     assert float(total) == pytest.approx(float(mono_loss(wave, depth, ones)[0]), abs=1e-6)
-
-
-def test_mono_scale_weight_reaches_the_loss_and_the_weights_provenance(frames, tmp_path):
-    from ghost.cli import build_parser
-    from ghost.train.cli import _make_task, _provenance
-
-    command = "train mono --data unused --out unused --resolution 32x32 --scale-weight 3".split()
-    args = build_parser().parse_args(command)
-    task = _make_task(args, frames, frames)
-    assert task.scale_weight == 3.0
-    assert "scale" in task.loss(torch.arange(2), torch.Generator().manual_seed(0))[1]
-    assert _provenance(args, {"step": 1, "wall_time_s": 1.0}, tmp_path)["scale_weight"] == 3.0
 
 
 def _train_args(stage, size, *options, backbone=None):
