@@ -102,6 +102,17 @@ def difference(before: np.ndarray, after: np.ndarray) -> np.ndarray:
     return colormap(distance, vmin=0.0, vmax=1.0, cmap=cv2.COLORMAP_INFERNO)
 
 
+def mask_probability(layers: GhostLayers) -> np.ndarray:
+    """TransDINO's probability on a fixed 0-1 scale (viridis), the mask it was cut into outlined.
+
+    The binary mask says what was found; this says how near the rest came. Glass missed at 0.3 is a
+    threshold away, glass missed at 0.02 was not seen at all, and a false blob at 0.99 is a confident
+    mistake: the three failures a real photo shows call for different fixes.
+    """
+    shown = colormap(layers.mask_prob, vmin=0.0, vmax=1.0, cmap=cv2.COLORMAP_VIRIDIS)
+    return outline(shown, layers.mask)
+
+
 def outlined_layer_images(layers: GhostLayers) -> dict[str, np.ndarray]:
     """``layer_images`` with the object mask outlined on the photo and on the composite, as the app and
     its figure show them (where a reader compares the repainted region with the input)."""

@@ -15,14 +15,15 @@ import cv2
 import numpy as np
 import viser
 
-from ghost.visualize import FIG1_CAPTIONS, LAYER_STEMS, colormap, difference, outlined_layer_images
+from ghost.visualize import FIG1_CAPTIONS, LAYER_STEMS, colormap, difference, mask_probability, outlined_layer_images
 from ghost_viz.scene import MAX_CLOUD_POINTS
 from ghost_viz.state import ALIGN_CHOICES, CLOUD_TITLES, CLOUDS, RunResult, ViewSettings
 
 GUI_IMAGE_WIDTH = 640  # the Layers grid's pictures: small in the grid, sharp when one is enlarged
-LAYER_KEYS = (*LAYER_STEMS, "difference")
+LAYER_KEYS = (*LAYER_STEMS, "difference", "probability")
 DEPTH_KEYS = ("depth_raw", "depth_ghost", "depth_gt", "error_raw", "error_ghost")
-TITLES = dict(zip(LAYER_KEYS, (*FIG1_CAPTIONS, "|Composite - RGB|"), strict=True)) | {
+EXTRA_CAPTIONS = ("|Composite - RGB|", "TransDINO probability (0-1; outline: the mask)")
+TITLES = dict(zip(LAYER_KEYS, (*FIG1_CAPTIONS, *EXTRA_CAPTIONS), strict=True)) | {
     "depth_raw": "Depth: raw photo", "depth_ghost": "Depth: GHOST image",
     "depth_gt": "Depth: ground truth", "error_raw": "|error|: raw", "error_ghost": "|error|: GHOST",
 }  # fmt: skip
@@ -345,6 +346,8 @@ def gui_pictures(result: RunResult) -> tuple[dict[str, np.ndarray], str]:
     layers = result.layers
     pictures = outlined_layer_images(layers)
     pictures["difference"] = difference(layers.rgb, layers.composite)
+    if "transdino" not in layers.overrides:  # a given mask has no probability to show
+        pictures["probability"] = mask_probability(layers)
     depth, text = depth_pictures(result)
     pictures.update(depth)
     return {k: _thumb(v) for k, v in pictures.items()}, text

@@ -216,6 +216,30 @@ def test_clouds_are_capped_styled_and_drawn(truth_result):
         server.stop()
 
 
+def test_the_probability_picture_shows_near_misses_apart_from_unseen_glass(truth_result):
+    """The Layers grid's TransDINO probability: a fixed 0-1 scale, so glass missed just under the
+    threshold looks unlike glass never seen, with the mask it was cut into outlined."""
+    import dataclasses
+
+    import cv2
+
+    from ghost.visualize import OUTLINE_COLOUR, mask_probability
+
+    h, w = truth_result.layers.mask_prob.shape
+    prob = np.tile(np.linspace(0.0, 1.0, w, dtype=np.float32), (h, 1))  # 0 at the left, 1 at the right
+    layers = dataclasses.replace(truth_result.layers, mask_prob=prob, mask=prob > 0.4)
+    picture = mask_probability(layers)
+    row, near, sure = h // 2, int(0.3 * (w - 1)), w - 3  # never seen, a near miss under the cut, certain
+    levels = np.array([[int(prob[row, x] * 255) for x in (0, near, sure)]], np.uint8)
+    expected = cv2.applyColorMap(levels, cv2.COLORMAP_VIRIDIS)[0, :, ::-1].astype(int)
+    assert np.abs(picture[row, [0, near, sure]].astype(int) - expected).max() <= 3
+    assert np.abs(expected[1] - expected[0]).max() > 40 and np.abs(expected[2] - expected[1]).max() > 40
+    # The cut at 0.4 is drawn where the mask begins; nowhere else is the outline's colour.
+    cut = int(np.argmax(prob[row] > 0.4))
+    magenta = np.abs(picture.astype(int) - OUTLINE_COLOUR).max(axis=-1) < 60  # anti-aliased; viridis has none
+    assert magenta[row, cut - 2 : cut + 3].any() and not magenta[:, : cut - 4].any()
+
+
 def test_the_figure_is_a_paper_figure_at_any_dpi_and_as_a_pdf(truth_result):
     from ghost.visualize import LAYER_STEMS, layer_captions, layer_images
     from ghost_viz.figure import CloudRender, build_figure, figure_bytes

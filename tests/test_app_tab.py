@@ -58,9 +58,9 @@ def test_photo_upload_runs_and_shows_everything(tab):
     assert {"decode", "backbone", "depth_raw", "depth_ghost", "clouds"} <= set(tab.last_timing)
     assert tab.last_timing["to_clouds"] > 0
     grid = p.layers.grid.content
-    for key in ("rgb", "mask", "composite", "difference", "depth_raw", "depth_ghost"):
+    for key in ("rgb", "mask", "composite", "difference", "probability", "depth_raw", "depth_ghost"):
         assert f'data-layer="{key}"' in grid, key
-    assert 'data-layer="depth_gt"' not in grid and grid.count("data:image/jpeg;base64,") == 11
+    assert 'data-layer="depth_gt"' not in grid and grid.count("data:image/jpeg;base64,") == 12
     assert "No ground truth" in p.metrics.content
     done = [n for n in tab.client.notifications if n.title.startswith("Done")]
     assert done and "TransDINO" in done[-1].body and not done[-1].loading
@@ -127,6 +127,12 @@ def test_ground_truth_uploads_add_metrics_without_rerunning_the_models(tab):
         tab._guarded(tab.on_intrinsics),
     )
     assert tab.state.result.K_source == "frame" and tab.state.result.K[0, 0] == 70
+    # With the uploaded mask in TransDINO's place there is no probability to show.
+    assert 'data-layer="probability"' in p.layers.grid.content
+    p.debug.gt_mask.value = True
+    assert tab.state.result.layers.overrides.get("transdino") == "given"
+    assert 'data-layer="probability"' not in p.layers.grid.content and 'data-layer="mask"' in p.layers.grid.content
+    p.debug.gt_mask.value = False
     # A mask of another view is refused, the tab keeps its input.
     wrong = io.BytesIO()
     Image.fromarray(np.zeros((10, 50), np.uint8)).save(wrong, "PNG")
