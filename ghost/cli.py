@@ -62,20 +62,28 @@ def _write_png(path: Path, image) -> None:
 
 
 def save_run(layers, folder: Path):
-    """Write one image's layers as PNGs, ``layers.npz`` and the Fig. 1 strip ``figure.png``; return the strip."""
+    """Write one image's layers as PNGs, ``layers.npz`` and the Fig. 1 strip ``figure.png``; return the strip.
+
+    ``probability.png`` (TransDINO's probability, the mask outlined) is written when TransDINO ran.
+    """
     import numpy as np
 
-    from ghost.visualize import figure_strip, layer_images
+    from ghost.visualize import figure_strip, layer_images, mask_probability
 
     folder.mkdir(parents=True, exist_ok=True)
     for stem, image in layer_images(layers).items():
         _write_png(folder / f"{stem}.png", image)
+    if "transdino" not in layers.overrides:
+        _write_png(folder / "probability.png", mask_probability(layers))
     figure = figure_strip(layers)
     _write_png(folder / "figure.png", figure)
     arrays = layers.arrays()
     np.savez_compressed(
         folder / "layers.npz",
-        **{k: arrays[k] for k in ("mask", "alpha", "foreground", "normal", "confidence", "textured", "composite")},
+        **{
+            k: arrays[k]
+            for k in ("mask_prob", "mask", "alpha", "foreground", "normal", "confidence", "textured", "composite")
+        },
     )
     return figure
 

@@ -1,11 +1,14 @@
 """`ghost init-weights` and `ghost run` end to end, in a subprocess, as a user calls them."""
 
+import json
 import subprocess
 import sys
 
 import cv2
 import numpy as np
 import pytest
+
+from ghost.pipeline import MASK_THRESHOLD
 
 
 def ghost(*args, cwd=None):
@@ -31,9 +34,11 @@ EXPECTED = {
     "confidence.png",
     "textured.png",
     "composite.png",
+    "probability.png",
     "layers.npz",
     "figure.png",
 }
+EXPECTED_ARRAYS = {"mask_prob", "mask", "alpha", "foreground", "normal", "confidence", "textured", "composite"}
 
 
 def test_run_writes_every_layer(weights, cleargrasp_real_dir, tmp_path):
@@ -44,7 +49,9 @@ def test_run_writes_every_layer(weights, cleargrasp_real_dir, tmp_path):
     folder = tmp_path / "out" / image.stem
     assert {p.name for p in folder.iterdir()} == EXPECTED
     layers = np.load(folder / "layers.npz")
-    assert set(layers.files) == {"mask", "alpha", "foreground", "normal", "confidence", "textured", "composite"}
+    assert set(layers.files) == EXPECTED_ARRAYS
+    threshold = json.loads((weights / "manifest.json").read_text()).get("mask_threshold", MASK_THRESHOLD)
+    np.testing.assert_array_equal(layers["mask"], layers["mask_prob"] > threshold)  # the mask is its probability cut
     assert layers["composite"].shape == (720, 1280, 3)
     assert layers["normal"].shape == (720, 1280, 3)
     assert cv2.imread(str(folder / "alpha.png")).shape == (720, 1280, 3)
@@ -77,6 +84,17 @@ def test_figure_stacks_one_strip_per_image(weights, tmp_path):
     assert figure.shape[0] == sum(s.shape[0] + 24 for s in strips) + 8
     assert figure.shape[1] == max(s.shape[1] for s in strips)
     np.testing.assert_array_equal(figure[: strips[0].shape[0], : strips[0].shape[1]], strips[0])
+
+
+def test_run_with_a_given_mask_writes_no_probability(weights, tmp_path):
+    image = tmp_path / "image.png"
+    cv2.imwrite(str(image), np.full((48, 64, 3), 128, np.uint8))
+    mask = tmp_path / "mask.png"
+    cv2.imwrite(str(mask), np.pad(np.full((16, 32), 255, np.uint8), 16))
+    result = ghost("run", image, "--mask", mask, "--weights", weights, "--out", tmp_path / "out")
+    assert result.returncode == 0, result.stderr
+    folder = tmp_path / "out" / "image"
+    assert {p.name for p in folder.iterdir()} == EXPECTED - {"probability.png"}
 
 
 def test_wrong_size_mask_and_missing_weights(weights, tmp_path):
