@@ -73,8 +73,8 @@ def save_run(layers, folder: Path):
     folder.mkdir(parents=True, exist_ok=True)
     for stem, image in layer_images(layers).items():
         _write_png(folder / f"{stem}.png", image)
-    if "transdino" not in layers.overrides:
-        _write_png(folder / "probability.png", mask_probability(layers))
+    if (probability := mask_probability(layers)) is not None:
+        _write_png(folder / "probability.png", probability)
     figure = figure_strip(layers)
     _write_png(folder / "figure.png", figure)
     arrays = layers.arrays()

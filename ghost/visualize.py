@@ -102,13 +102,16 @@ def difference(before: np.ndarray, after: np.ndarray) -> np.ndarray:
     return colormap(distance, vmin=0.0, vmax=1.0, cmap=cv2.COLORMAP_INFERNO)
 
 
-def mask_probability(layers: GhostLayers) -> np.ndarray:
-    """TransDINO's probability on a fixed 0-1 scale (viridis), the mask it was cut into outlined.
+def mask_probability(layers: GhostLayers) -> np.ndarray | None:
+    """TransDINO's probability on a fixed 0-1 scale (viridis), the mask it was cut into outlined;
+    None when a mask was given in TransDINO's place, which has no probability to show.
 
     The binary mask says what was found; this says how near the rest came. Glass missed at 0.3 is a
     threshold away, glass missed at 0.02 was not seen at all, and a false blob at 0.99 is a confident
     mistake: the three failures a real photo shows call for different fixes.
     """
+    if "transdino" in layers.overrides:
+        return None
     shown = colormap(layers.mask_prob, vmin=0.0, vmax=1.0, cmap=cv2.COLORMAP_VIRIDIS)
     return outline(shown, layers.mask)
 

@@ -346,8 +346,8 @@ def gui_pictures(result: RunResult) -> tuple[dict[str, np.ndarray], str]:
     layers = result.layers
     pictures = outlined_layer_images(layers)
     pictures["difference"] = difference(layers.rgb, layers.composite)
-    if "transdino" not in layers.overrides:  # a given mask has no probability to show
-        pictures["probability"] = mask_probability(layers)
+    if (probability := mask_probability(layers)) is not None:
+        pictures["probability"] = probability
     depth, text = depth_pictures(result)
     pictures.update(depth)
     return {k: _thumb(v) for k, v in pictures.items()}, text
