@@ -1,6 +1,5 @@
 """`ghost init-weights` and `ghost run` end to end, in a subprocess, as a user calls them."""
 
-import json
 import subprocess
 import sys
 
@@ -8,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from ghost.pipeline import MASK_THRESHOLD
+from ghost.pipeline import GhostPipeline
 
 
 def ghost(*args, cwd=None):
@@ -50,7 +49,7 @@ def test_run_writes_every_layer(weights, cleargrasp_real_dir, tmp_path):
     assert {p.name for p in folder.iterdir()} == EXPECTED
     layers = np.load(folder / "layers.npz")
     assert set(layers.files) == EXPECTED_ARRAYS
-    threshold = json.loads((weights / "manifest.json").read_text()).get("mask_threshold", MASK_THRESHOLD)
+    threshold = GhostPipeline.from_pretrained(weights).mask_threshold  # the manifest's, as `ghost run` reads it
     np.testing.assert_array_equal(layers["mask"], layers["mask_prob"] > threshold)  # the mask is its probability cut
     assert layers["composite"].shape == (720, 1280, 3)
     assert layers["normal"].shape == (720, 1280, 3)
